@@ -1,0 +1,360 @@
+"""The Zenoh bus: one helper builds the `zenoh.Config`, typed publish/subscribe under `dronestab/<drone_id>/`.
+
+Defaults keep every session on loopback: multicast and gossip scouting off, explicit endpoints only (the router
+`dronestab router` listens on tcp/127.0.0.1:7447 and every service connects to it), lease 1 s so a dead process's
+liveliness token vanishes within about a second. `--mode`, `--connect`, `--listen` and `--config FILE.json5`
+override them.
+
+Why services default to *client* mode and not peer mode: with zenoh 1.10, peers attached to a router exchange no
+data once gossip scouting is off (measured here: a peer's put never reached another peer through the router, while
+clients of the same router got it at once). Peer mode stays available (`--mode peer`) for direct peer links with
+explicit `--listen`/`--connect` pairs.
+
+Callbacks run on Zenoh's threads and never block: they decode and hand the message to a latest-value slot (video,
+state), a bounded FIFO (commands, keyframes) or a non-blocking user callback. Undecodable payloads (wrong type,
+wrong schema version, garbage) are counted per topic, logged once per kind, and dropped.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import json
+import logging
+import re
+import threading
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Generic, Literal, TypeVar
+
+import msgspec
+import zenoh
+
+from schemas import codec, topics
+from schemas.base import Message, now_ns
+from schemas.ops import OpsReply, OpsRequest
+
+log = logging.getLogger(__name__)
+
+M = TypeVar("M", bound=Message)
+
+DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
+_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream)/.+$")
+
+
+class BusError(RuntimeError):
+    """The bus could not be configured or opened."""
+
+
+@dataclass(frozen=True)
+class BusOptions:
+    """How a process joins the bus. Tunables with units; validated on construction."""
+
+    mode: Literal["peer", "client", "router"] = "client"
+    connect: tuple[str, ...] = (DEFAULT_ROUTER_ENDPOINT,)
+    listen: tuple[str, ...] = ()
+    config_file: Path | None = None  # a zenoh JSON5 config applied first; the fields above override it
+    lease_ms: int = 1000  # [ms] 100-60000: link lease; liveliness of a dead peer ends after about this long
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("peer", "client", "router"):
+            raise BusError(f"bus mode must be peer, client or router, got {self.mode!r}")
+        for ep in (*self.connect, *self.listen):
+            if not _ENDPOINT.match(ep):
+                raise BusError(f"bad Zenoh endpoint {ep!r}: expected e.g. tcp/127.0.0.1:7447")
+        if not 100 <= self.lease_ms <= 60000:
+            raise BusError(f"lease_ms must be in [100, 60000] ms, got {self.lease_ms}")
+        if self.config_file is not None and not Path(self.config_file).is_file():
+            raise BusError(f"Zenoh config file {self.config_file} does not exist")
+
+
+def make_config(opts: BusOptions) -> zenoh.Config:
+    """The one place a `zenoh.Config` is built (loopback, no scouting, explicit endpoints)."""
+    conf = zenoh.Config.from_file(str(opts.config_file)) if opts.config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(opts.mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
+    conf.insert_json5("listen/endpoints", json.dumps(list(opts.listen)))
+    conf.insert_json5("transport/link/tx/lease", str(opts.lease_ms))
+    conf.insert_json5("transport/link/tx/keep_alive", "4")
+    conf.insert_json5("scouting/delay", "0")  # [ms] nothing to scout: do not wait at open
+    # Services may start before the router: keep retrying instead of failing to open.
+    conf.insert_json5("connect/exit_on_failure", json.dumps({"router": False, "peer": False, "client": False}))
+    conf.insert_json5("connect/timeout_ms", json.dumps({"router": -1, "peer": -1, "client": -1}))
+    conf.insert_json5("timestamping/enabled", json.dumps({"router": False, "peer": False, "client": False}))
+    return conf
+
+
+@dataclass
+class BusStats:
+    """Per-topic counts of received and dropped messages, for status messages and `bus` tools."""
+
+    received: collections.Counter[str] = field(default_factory=collections.Counter)
+    bad: collections.Counter[str] = field(default_factory=collections.Counter)
+    _logged: set[tuple[str, str]] = field(default_factory=set)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def count_bad(self, topic: str, exc: Exception) -> None:
+        kind = type(exc).__name__ + ":" + str(exc).split(":", 1)[0][:60]
+        with self._lock:
+            self.bad[topic] += 1
+            first = (topic, kind) not in self._logged
+            self._logged.add((topic, kind))
+        if first:
+            log.warning("dropping undecodable message on %s: %s (logged once per kind)", topic, exc)
+
+
+class Latest(Generic[M]):
+    """A ring of one: the newest message of a topic, with a sequence counter and a wait."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._msg: M | None = None
+        self._count = 0
+
+    def _put(self, msg: M) -> None:
+        with self._cond:
+            self._msg = msg
+            self._count += 1
+            self._cond.notify_all()
+
+    @property
+    def count(self) -> int:
+        """How many messages arrived so far."""
+        return self._count
+
+    def get(self) -> M | None:
+        """The newest message, or None if none arrived yet."""
+        return self._msg
+
+    def wait_newer(self, seen: int, timeout: float) -> tuple[M | None, int]:
+        """Block until more than `seen` messages arrived (or timeout); return (newest, count)."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while self._count <= seen:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._cond.wait(left)
+            return self._msg, self._count
+
+
+class Fifo(Generic[M]):
+    """A bounded FIFO: nothing is lost until `maxlen`; beyond that the oldest is dropped and counted."""
+
+    def __init__(self, maxlen: int) -> None:
+        self._q: collections.deque[M] = collections.deque(maxlen=maxlen)
+        self._cond = threading.Condition()
+        self.overflow = 0
+
+    def _put(self, msg: M) -> None:
+        with self._cond:
+            if len(self._q) == self._q.maxlen:
+                self.overflow += 1
+            self._q.append(msg)
+            self._cond.notify_all()
+
+    def get(self, timeout: float | None = None) -> M | None:
+        """Pop the oldest message, waiting up to timeout seconds (None: do not wait)."""
+        with self._cond:
+            if not self._q and timeout:
+                self._cond.wait_for(lambda: bool(self._q), timeout)
+            return self._q.popleft() if self._q else None
+
+    def __len__(self) -> int:
+        return len(self._q)
+
+
+class TypedPublisher(Generic[M]):
+    """Publishes one message type on one key; stamps `t_pub_ns`."""
+
+    def __init__(self, publisher: zenoh.Publisher, msg_type: type[M]) -> None:
+        self._pub = publisher
+        self._type = msg_type
+
+    def put(self, msg: M) -> None:
+        if not isinstance(msg, self._type):
+            raise TypeError(f"expected {self._type.__name__}, got {type(msg).__name__}")
+        stamped = msgspec.structs.replace(msg, t_pub_ns=now_ns())
+        self._pub.put(codec.encode(stamped))
+
+
+class Bus:
+    """One service's session on the bus: typed pub/sub under `dronestab/<drone_id>/`, ops queries, liveliness."""
+
+    def __init__(self, session: zenoh.Session, drone_id: str, service: str) -> None:
+        self.session = session
+        self.drone_id = topics.validate_drone_id(drone_id)
+        self.service = service
+        self.stats = BusStats()
+        self._closables: list[object] = []
+        self._token = session.liveliness().declare_token(topics.alive_key(drone_id, service))
+        self._ops_pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix=f"{service}-ops")
+
+    @classmethod
+    def open(cls, opts: BusOptions, drone_id: str, service: str) -> Bus:
+        try:
+            session = zenoh.open(make_config(opts))
+        except Exception as exc:  # zenoh raises its own ZError
+            raise BusError(f"cannot open the Zenoh session ({opts}): {exc}") from exc
+        return cls(session, drone_id, service)
+
+    def key(self, topic: str) -> str:
+        return topics.key(self.drone_id, topic)
+
+    # --- publish -------------------------------------------------------------------------------------------
+    def publisher(self, topic: str, msg_type: type[M] | None = None, *, express: bool = False) -> TypedPublisher[M]:
+        """A typed publisher for a topic of the DESIGN table (type checked against the table)."""
+        expected = topics.TOPICS.get(topic)
+        msg_type = msg_type or expected  # type: ignore[assignment]
+        if msg_type is None:
+            raise BusError(f"unknown topic {topic!r} and no message type given")
+        if expected is not None and expected is not msg_type:
+            raise BusError(f"topic {topic} carries {expected.__name__}, not {msg_type.__name__}")
+        pub = self.session.declare_publisher(
+            self.key(topic),
+            congestion_control=zenoh.CongestionControl.DROP,
+            priority=zenoh.Priority.INTERACTIVE_HIGH if express else zenoh.Priority.DATA,
+            express=express,
+        )
+        self._closables.append(pub)
+        return TypedPublisher(pub, msg_type)  # type: ignore[arg-type]
+
+    # --- subscribe -----------------------------------------------------------------------------------------
+    def _subscribe(self, topic: str, msg_type: type[M], deliver: Callable[[M], None]) -> None:
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                msg = codec.decode(sample.payload.to_bytes(), msg_type)
+            except codec.SchemaError as exc:
+                self.stats.count_bad(topic, exc)
+                return
+            self.stats.received[topic] += 1
+            deliver(msg)
+
+        sub = self.session.declare_subscriber(self.key(topic), on_sample)
+        self._closables.append(sub)
+
+    def subscribe_latest(self, topic: str, msg_type: type[M]) -> Latest[M]:
+        """Latest-value subscription (ring of 1): for video, navdata, state."""
+        slot: Latest[M] = Latest()
+        self._subscribe(topic, msg_type, slot._put)
+        return slot
+
+    def subscribe_fifo(self, topic: str, msg_type: type[M], maxlen: int = 1000) -> Fifo[M]:
+        """FIFO subscription: for commands and keyframes, where order and every message count."""
+        q: Fifo[M] = Fifo(maxlen)
+        self._subscribe(topic, msg_type, q._put)
+        return q
+
+    def subscribe(self, topic: str, msg_type: type[M], callback: Callable[[M], None]) -> None:
+        """Raw callback subscription; the callback runs on a Zenoh thread and must not block."""
+        self._subscribe(topic, msg_type, callback)
+
+    # --- operator requests ---------------------------------------------------------------------------------
+    def serve_ops(self, verb: str, handler: Callable[[OpsRequest], OpsReply]) -> None:
+        """Serve `ops/<verb>`: the handler runs on a worker thread (it may wait for the drone), never on Zenoh's."""
+        key = topics.ops_key(self.drone_id, verb)
+
+        def work(query: zenoh.Query, payload: bytes | None) -> None:
+            t0 = time.monotonic()
+            try:
+                req = codec.decode(payload, OpsRequest) if payload else OpsRequest(verb=verb)  # type: ignore[arg-type]
+                if req.verb != verb:
+                    reply = OpsReply(verb=req.verb, ok=False, message=f"request verb {req.verb} sent to ops/{verb}")
+                else:
+                    reply = handler(req)
+            except codec.SchemaError as exc:
+                self.stats.count_bad(f"ops/{verb}", exc)
+                reply = OpsReply(verb=verb, ok=False, message=f"bad request: {exc}")  # type: ignore[arg-type]
+            except Exception as exc:  # a handler bug must still answer the operator
+                log.exception("ops/%s handler failed", verb)
+                reply = OpsReply(verb=verb, ok=False, message=f"internal error: {exc}")  # type: ignore[arg-type]
+            reply = msgspec.structs.replace(reply, elapsed_s=time.monotonic() - t0, t_pub_ns=now_ns())
+            try:
+                query.reply(key, codec.encode(reply))
+            finally:
+                query.drop()
+
+        def on_query(query: zenoh.Query) -> None:
+            payload = query.payload.to_bytes() if query.payload is not None else None
+            self._ops_pool.submit(work, query, payload)
+
+        q = self.session.declare_queryable(key, on_query)
+        self._closables.append(q)
+
+    def request(self, verb: str, req: OpsRequest | None = None, timeout_s: float | None = None) -> OpsReply:
+        """Send an operator request and wait for the reply; a missing server becomes a clear failed reply."""
+        req = req or OpsRequest(verb=verb)  # type: ignore[arg-type]
+        timeout = timeout_s if timeout_s is not None else req.timeout_s + 1.0
+        req = msgspec.structs.replace(req, t_pub_ns=now_ns(), t_sample_ns=now_ns())
+        replies = self.session.get(topics.ops_key(self.drone_id, verb), payload=codec.encode(req), timeout=timeout)
+        for reply in replies:
+            if reply.ok is not None:
+                try:
+                    return codec.decode(reply.ok.payload.to_bytes(), OpsReply)
+                except codec.SchemaError as exc:
+                    return OpsReply(verb=req.verb, ok=False, message=f"undecodable reply: {exc}")
+            if reply.err is not None:
+                return OpsReply(verb=req.verb, ok=False, message=f"error reply: {reply.err.payload.to_string()}")
+        return OpsReply(
+            verb=req.verb,
+            ok=False,
+            message=f"no service answered ops/{verb} for drone {self.drone_id!r} within {timeout:.1f} s",
+        )
+
+    # --- liveliness ----------------------------------------------------------------------------------------
+    def alive_services(self, timeout_s: float = 1.0) -> set[str]:
+        """Which services of this drone hold a liveliness token right now."""
+        prefix = topics.alive_key(self.drone_id, "")
+        names = set()
+        for reply in self.session.liveliness().get(topics.alive_key(self.drone_id, "*"), timeout=timeout_s):
+            if reply.ok is not None:
+                names.add(str(reply.ok.key_expr)[len(prefix) :])
+        return names
+
+    def wait_alive(self, service: str, timeout_s: float) -> bool:
+        """Wait (on liveliness events, not sleeps) until `service` is alive; False on timeout."""
+        ev = threading.Event()
+        key = topics.alive_key(self.drone_id, service)
+
+        def on_token(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.PUT:
+                ev.set()
+
+        sub = self.session.liveliness().declare_subscriber(key, on_token, history=True)
+        try:
+            return ev.wait(timeout_s)
+        finally:
+            sub.undeclare()
+
+    def close(self) -> None:
+        self._ops_pool.shutdown(wait=False, cancel_futures=True)
+        for c in reversed(self._closables):
+            with contextlib.suppress(Exception):  # already gone with the session
+                c.undeclare()  # type: ignore[attr-defined]
+        try:
+            self._token.undeclare()
+        finally:
+            self.session.close()
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@contextmanager
+def open_router(listen: tuple[str, ...] = (DEFAULT_ROUTER_ENDPOINT,), lease_ms: int = 1000) -> Iterator[zenoh.Session]:
+    """A router-mode session (what `dronestab router` runs; tests run one in process on a free port)."""
+    opts = BusOptions(mode="router", connect=(), listen=listen, lease_ms=lease_ms)
+    session = zenoh.open(make_config(opts))
+    try:
+        yield session
+    finally:
+        session.close()

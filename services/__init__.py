@@ -1,0 +1,1 @@
+"""dronestab services: link, vision, fusion, control, sim, viewer, supervisor (one folder each)."""

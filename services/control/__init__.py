@@ -1,0 +1,1 @@
+"""dronestab control service (see DESIGN.md)."""

@@ -1,0 +1,1 @@
+"""dronestab fusion service (see DESIGN.md)."""

@@ -1,0 +1,1 @@
+"""dronestab sim service (see DESIGN.md)."""

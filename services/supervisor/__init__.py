@@ -1,0 +1,1 @@
+"""dronestab supervisor service (see DESIGN.md)."""

@@ -1,0 +1,1 @@
+"""dronestab viewer service (see DESIGN.md)."""

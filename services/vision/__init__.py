@@ -1,0 +1,1 @@
+"""dronestab vision service (see DESIGN.md)."""
