@@ -223,7 +223,7 @@ class Bus:
             express=express,
         )
         self._closables.append(pub)
-        return TypedPublisher(pub, msg_type)  # type: ignore[arg-type]
+        return TypedPublisher(pub, msg_type)
 
     # --- subscribe -----------------------------------------------------------------------------------------
     def _subscribe(self, topic: str, msg_type: type[M], deliver: Callable[[M], None]) -> None:

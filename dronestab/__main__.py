@@ -1,0 +1,7 @@
+"""`python -m dronestab` runs the command line."""
+
+import sys
+
+from dronestab.cli import main
+
+sys.exit(main())

@@ -1,0 +1,191 @@
+"""`dronestab`: the one command line. Each subcommand is a thin wrapper over a service or a tool.
+
+Subcommands that exist today: link (+ link inspect), router, schemas export, bench link, demo. Services parse
+their own tunables from their config dataclass (units and ranges there); bus options are shared.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+
+log = logging.getLogger("dronestab")
+
+
+def _add_bus_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("bus (Zenoh)")
+    g.add_argument("--drone-id", default="ardrone", help="key prefix dronestab/<id>/ (default: ardrone)")
+    g.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="Zenoh endpoint to connect to (repeatable; default tcp/127.0.0.1:7447, the router)",
+    )
+    g.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh endpoint to listen on (repeatable)")
+    g.add_argument("--mode", choices=("client", "peer"), default="client", help="Zenoh session mode")
+    g.add_argument("--config", type=Path, metavar="FILE.json5", help="Zenoh config file (flags override it)")
+
+
+def _bus_options(args: argparse.Namespace) -> object:
+    from dronestab.bus import DEFAULT_ROUTER_ENDPOINT, BusOptions
+
+    return BusOptions(
+        mode=args.mode,
+        connect=tuple(args.connect or (DEFAULT_ROUTER_ENDPOINT,)),
+        listen=tuple(args.listen or ()),
+        config_file=args.config,
+    )
+
+
+def _stop_event() -> threading.Event:
+    """An event set by SIGINT/SIGTERM, so services stop cleanly (and send hover as their last command)."""
+    ev = threading.Event()
+
+    def handler(signum: int, frame: object) -> None:
+        ev.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return ev
+
+
+def cmd_link(args: argparse.Namespace) -> int:
+    from dronestab.bus import Bus
+    from services.link.config import LinkConfig
+    from services.link.service import SERVICE_NAME, run_link
+
+    cfg = LinkConfig(
+        drone_address=args.drone,
+        navdata_port=args.navdata_port,
+        at_port=args.at_port,
+        video_port=args.video_port,
+        video_enabled=not args.no_video,
+        navdata_mode=args.navdata_mode,
+        command_timeout_ms=args.command_timeout_ms,
+        send_rate_hz=args.send_rate_hz,
+    )
+    stop = _stop_event()
+    with Bus.open(_bus_options(args), args.drone_id, SERVICE_NAME) as bus:  # type: ignore[arg-type]
+        return run_link(cfg, bus, duration_s=args.duration, stop=stop)
+
+
+def cmd_link_inspect(args: argparse.Namespace) -> int:
+    from services.link.inspect import inspect_file
+
+    return inspect_file(args.file)
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    from dronestab.bus import open_router
+
+    stop = _stop_event()
+    listen = tuple(args.listen or ("tcp/127.0.0.1:7447",))
+    with open_router(listen):
+        log.info("router listening on %s", ", ".join(listen))
+        while not stop.wait(1.0):
+            pass
+    return 0
+
+
+def cmd_schemas_export(args: argparse.Namespace) -> int:
+    from schemas.export import export_all
+
+    for path in export_all(args.dir):
+        print(path)
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    if args.what == "link":
+        from dronestab.bench import link
+
+        argv = ["--quick"] if args.quick else []
+        if args.json:
+            argv += ["--json", str(args.json)]
+        return int(link.main(argv))
+    raise SystemExit(f"unknown benchmark {args.what}")
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from dronestab.demo import run_demo
+
+    return int(run_demo(out_dir=args.out, duration_s=args.duration))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="dronestab", description=__doc__.splitlines()[0])
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for debug)")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    link = sub.add_parser("link", help="the AR.Drone 2 link service (AT, navdata, video) / inspect captures")
+    link.add_argument("--drone", default="192.168.1.1", help="drone IPv4 address (default 192.168.1.1)")
+    link.add_argument("--navdata-port", type=int, default=5554)
+    link.add_argument("--at-port", type=int, default=5556)
+    link.add_argument("--video-port", type=int, default=5555)
+    link.add_argument("--no-video", action="store_true", help="do not open the TCP video stream")
+    link.add_argument(
+        "--navdata-mode", choices=("demo", "full"), default="demo", help="demo ~15 Hz or full ~200 Hz with raw sensors"
+    )
+    link.add_argument(
+        "--command-timeout-ms",
+        type=float,
+        default=150.0,
+        help="[ms] an older control/command becomes hover (default 150)",
+    )
+    link.add_argument("--send-rate-hz", type=float, default=30.0, help="[Hz] AT sender rate (default 30)")
+    link.add_argument("--duration", type=float, help="[s] stop after this long")
+    _add_bus_args(link)
+    link.set_defaults(func=cmd_link)
+    link_sub = link.add_subparsers(dest="link_command", metavar="SUBCOMMAND")
+    insp = link_sub.add_parser("inspect", help="decode a navdata capture or PaVE stream file to JSON lines")
+    insp.add_argument("file", type=Path)
+    insp.set_defaults(func=cmd_link_inspect)
+
+    router = sub.add_parser("router", help="a Zenoh router (hub of the bus; every service connects to it)")
+    router.add_argument(
+        "--listen", action="append", metavar="ENDPOINT", help="endpoint(s) to listen on (default tcp/127.0.0.1:7447)"
+    )
+    router.set_defaults(func=cmd_router)
+
+    sch = sub.add_parser("schemas", help="message schemas")
+    sch_sub = sch.add_subparsers(dest="schemas_command", metavar="SUBCOMMAND", required=True)
+    exp = sch_sub.add_parser("export", help="write one JSON Schema per message type into DIR")
+    exp.add_argument("dir", type=Path)
+    exp.set_defaults(func=cmd_schemas_export)
+
+    bench = sub.add_parser("bench", help="benchmarks (print a table, write JSON)")
+    bench.add_argument("what", choices=("link",))
+    bench.add_argument("--quick", action="store_true", help="fewer repetitions")
+    bench.add_argument("--json", type=Path, help="where to write the JSON results")
+    bench.set_defaults(func=cmd_bench)
+
+    demo = sub.add_parser("demo", help="the main job for now: link against the scripted fake drone on loopback")
+    demo.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
+    demo.add_argument("--duration", type=float, default=6.0, help="[s] hover time between take-off and landing")
+    demo.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.WARNING - 10 * min(args.verbose, 2) if args.verbose else logging.INFO
+    logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s: %(message)s", stream=sys.stderr)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, RuntimeError) as exc:  # config and bus errors: a clear message, no traceback
+        if args.verbose:
+            raise
+        print(f"dronestab {args.command}: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
