@@ -289,7 +289,10 @@ class Bus:
 
     def request(self, verb: str, req: OpsRequest | None = None, timeout_s: float | None = None) -> OpsReply:
         """Send an operator request and wait for the reply; a missing server becomes a clear failed reply."""
-        req = req or OpsRequest(verb=verb)  # type: ignore[arg-type]
+        if req is None:
+            # The service's own wait must end (with a clear reply) before the query's timeout does.
+            service_wait = max(timeout_s - 0.5, 0.1) if timeout_s is not None else OpsRequest().timeout_s
+            req = OpsRequest(verb=verb, timeout_s=service_wait)  # type: ignore[arg-type]
         timeout = timeout_s if timeout_s is not None else req.timeout_s + 1.0
         req = msgspec.structs.replace(req, t_pub_ns=now_ns(), t_sample_ns=now_ns())
         replies = self.session.get(topics.ops_key(self.drone_id, verb), payload=codec.encode(req), timeout=timeout)

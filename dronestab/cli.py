@@ -101,7 +101,7 @@ def cmd_schemas_export(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "link":
-        from dronestab.bench import link
+        from dronestab.bench import link as link
 
         argv = ["--quick"] if args.quick else []
         if args.json:

@@ -7,6 +7,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Literal
 
+from services.link.at import AtEncoder
+from services.link.errors import AtEncodeError
 from services.link.navdata import OptionTag
 
 # Navdata options the link asks for in demo mode: the demo block plus the drone clock, so every packet carries a
@@ -29,8 +31,11 @@ class LinkConfigError(ValueError):
     """A link tunable is outside its documented range."""
 
 
-def _check(name: str, value: float, low: float, high: float, unit: str) -> None:
-    if not (isinstance(value, int | float) and math.isfinite(value) and low <= value <= high):
+def _check(name: str, value: float, low: float, high: float, unit: str, integer: bool = False) -> None:
+    kind = int if integer else int | float
+    if isinstance(value, bool) or not isinstance(value, kind):
+        raise LinkConfigError(f"link.{name} = {value!r} must be {'an integer' if integer else 'a number'} {unit}")
+    if not (math.isfinite(value) and low <= value <= high):
         raise LinkConfigError(f"link.{name} = {value!r} {unit} is outside [{low}, {high}] {unit}")
 
 
@@ -67,10 +72,10 @@ class LinkConfig:
         except ValueError as exc:
             raise LinkConfigError(f"link.drone_address {self.drone_address!r} is not an IPv4 address") from exc
         for name in ("navdata_port", "at_port", "video_port"):
-            _check(name, getattr(self, name), 1, 65535, "")
+            _check(name, getattr(self, name), 1, 65535, "", integer=True)
         if self.navdata_mode not in ("demo", "full"):
             raise LinkConfigError(f"link.navdata_mode must be demo or full, got {self.navdata_mode!r}")
-        _check("navdata_options", self.navdata_options, 0, 0xFFFFFFFF, "")
+        _check("navdata_options", self.navdata_options, 0, 0xFFFFFFFF, "", integer=True)
         _check("send_rate_hz", self.send_rate_hz, 10, 100, "Hz")
         _check("command_timeout_ms", self.command_timeout_ms, 20, 1000, "ms")
         _check("navdata_retrigger_s", self.navdata_retrigger_s, 0.1, 10, "s")
@@ -82,12 +87,18 @@ class LinkConfig:
         _check("clock_window_s", self.clock_window_s, 1, 600, "s")
         _check("takeoff_timeout_s", self.takeoff_timeout_s, 1, 60, "s")
         _check("land_timeout_s", self.land_timeout_s, 1, 60, "s")
-        _check("emergency_ticks", self.emergency_ticks, 1, 100, "ticks")
+        _check("emergency_ticks", self.emergency_ticks, 1, 100, "ticks", integer=True)
         _check("takeoff_min_battery_pct", self.takeoff_min_battery_pct, 0, 100, "%")
-        _check("stale_sequence_window", self.stale_sequence_window, 1, 1 << 30, "packets")
+        _check("stale_sequence_window", self.stale_sequence_window, 1, 1 << 30, "packets", integer=True)
         for key, value in self.drone_config.items():
-            if ":" not in key or any(c in key + value for c in '"\r\n\0'):
-                raise LinkConfigError(f"link.drone_config entry {key!r}={value!r} is not a valid drone setting")
+            # Exactly the encoder's rules (str, printable ASCII without '"', "section:key"): an entry it refuses
+            # would make every sender tick raise and the link crash-loop.
+            try:
+                AtEncoder().config(key, value)
+            except AtEncodeError as exc:
+                raise LinkConfigError(
+                    f"link.drone_config entry {key!r}={value!r} is not a valid drone setting: {exc}"
+                ) from exc
 
     @property
     def is_loopback(self) -> bool:

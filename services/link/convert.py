@@ -26,7 +26,7 @@ DEG_TO_RAD = math.pi / 180.0
 
 def native_vec_to_body(x: float, y: float, z: float, scale: float) -> Vec3:
     """Native body vector (x fwd, y right, z down) → project body vector (x fwd, y left, z up), scaled."""
-    return Vec3(x * scale, -y * scale, -z * scale)
+    return Vec3(x * scale + 0.0, -y * scale + 0.0, -z * scale + 0.0)  # + 0.0: no negative zeros
 
 
 def _finite(value: float) -> float:
@@ -65,8 +65,8 @@ def navdata_to_message(packet: nd.NavdataPacket, t_sample_ns: int) -> Navdata | 
         com_watchdog=bool(state & nd.ArdroneState.COM_WATCHDOG),
         battery_pct=float(min(max(demo.vbat_flying_percentage, 0), 100)),
         roll=_finite(demo.phi) * MDEG_TO_RAD,
-        pitch=-_finite(demo.theta) * MDEG_TO_RAD,
-        yaw=-_finite(demo.psi) * MDEG_TO_RAD,
+        pitch=-_finite(demo.theta) * MDEG_TO_RAD + 0.0,
+        yaw=-_finite(demo.psi) * MDEG_TO_RAD + 0.0,
         altitude=max(demo.altitude, 0) * MM_TO_M,
         v_body=native_vec_to_body(_finite(demo.vx), _finite(demo.vy), _finite(demo.vz), MM_TO_M),
         acc_body=acc,
@@ -99,7 +99,8 @@ def pave_to_message(record: PaveRecord, t_sample_ns: int, camera: str = "front")
 def _clamp(x: float) -> float:
     if not math.isfinite(x):
         return 0.0
-    return min(1.0, max(-1.0, x))
+    # + 0.0 turns -0.0 (from negating a zero) into 0.0, so the wire carries 0, not the bit pattern -2147483648.
+    return min(1.0, max(-1.0, x)) + 0.0
 
 
 def command_to_pcmd(cmd: ControlCommand) -> tuple[int, float, float, float, float] | None:

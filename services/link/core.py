@@ -108,8 +108,10 @@ class LinkCore:
         self._want_ack_clear = False
         self._comwdg_due = False
         self._takeoff_wanted = False
-        self._emergency_ticks = 0
+        self._select_plan: deque[bool] = deque()  # REF SELECT bit for the coming ticks (emergency edges)
+        self._last_select = False
         self._oneshots: list[Callable[[AtEncoder], str]] = []
+        self._oneshots_sent_ns: int | None = None  # when the last one-shot (FTRIM, CALIB) went out
         self._command: ControlCommand | None = None
         self._command_receipt_ns = 0
         self.navdata_mode = "none"
@@ -275,18 +277,18 @@ class LinkCore:
                 self.counters.config_resends += 1
             if self._want_ack_clear or self._config_phase is ConfigPhase.WAIT_CLEAR:
                 cmds.append(enc.ctrl(CtrlMode.ACK, 0))
-            emergency = self._emergency_ticks > 0
-            if emergency:
-                self._emergency_ticks -= 1
+            emergency = self._select_plan.popleft() if self._select_plan else False
+            self._last_select = emergency
             cmds.append(enc.ref(takeoff=self._takeoff_wanted and not emergency, emergency=emergency))
             pcmd = self._fresh_pcmd(now_ns)
             cmds.append(enc.hover() if pcmd is None else enc.pcmd(*pcmd))
             if self._comwdg_due:
                 cmds.append(enc.comwdg())
                 self._comwdg_due = False
-            for make in self._oneshots:
-                cmds.append(make(enc))
-            self._oneshots.clear()
+            if self._oneshots:
+                cmds.extend(make(enc) for make in self._oneshots)
+                self._oneshots.clear()
+                self._oneshots_sent_ns = now_ns
             datagrams = pack_datagrams(cmds)
             self.counters.datagrams_sent += len(datagrams)
             return datagrams
@@ -315,19 +317,30 @@ class LinkCore:
                 self._command = None
 
     def trigger_emergency(self) -> None:
-        """REF with the SELECT bit for `emergency_ticks` ticks (the firmware toggles on the 0→1 edge)."""
+        """REF with the SELECT bit for `emergency_ticks` ticks (the firmware toggles on the 0→1 edge).
+
+        If the bit is still high from an earlier request, one tick without it comes first, so this request
+        makes an edge of its own."""
         with self._lock:
             self._takeoff_wanted = False
             self._command = None
-            self._emergency_ticks = self.cfg.emergency_ticks
+            gap = [False] if (self._last_select or any(self._select_plan)) else []
+            self._select_plan = deque(gap + [True] * self.cfg.emergency_ticks)
 
     def send_ftrim(self) -> None:
         with self._lock:
             self._oneshots.append(lambda enc: enc.ftrim())
+            self._oneshots_sent_ns = None
 
     def send_calib(self) -> None:
         with self._lock:
             self._oneshots.append(lambda enc: enc.calib(0))
+            self._oneshots_sent_ns = None
+
+    def answered_since_oneshot(self, snap: DroneSnapshot) -> bool:
+        """True once the queued one-shots went out and `snap` comes from a packet received after that."""
+        sent = self._oneshots_sent_ns
+        return sent is not None and snap.receipt_ns > sent
 
     @property
     def config_pending(self) -> int:

@@ -97,7 +97,9 @@ def inspect_pave(data: bytes, out: TextIO) -> int:
     return 1 if bad else 0
 
 
-def inspect_file(path: Path, out: TextIO = sys.stdout, err: TextIO = sys.stderr) -> int:
+def inspect_file(path: Path, out: TextIO | None = None, err: TextIO | None = None) -> int:
+    out = out or sys.stdout
+    err = err or sys.stderr
     try:
         data = path.read_bytes()
     except OSError as exc:

@@ -324,7 +324,11 @@ class LinkService:
         self.core.send_ftrim()
         return self._wait(
             "trim",
-            lambda s: abs(s.roll_rad) < LEVEL_AFTER_TRIM_RAD and abs(s.pitch_rad) < LEVEL_AFTER_TRIM_RAD,
+            lambda s: (
+                self.core.answered_since_oneshot(s)
+                and abs(s.roll_rad) < LEVEL_AFTER_TRIM_RAD
+                and abs(s.pitch_rad) < LEVEL_AFTER_TRIM_RAD
+            ),
             min(req.timeout_s, 3.0),
             "level attitude after FTRIM",
         )
