@@ -51,6 +51,9 @@ class LinkConfig:
     navdata_mode: Literal["demo", "full"] = "demo"  # demo ~15 Hz, full ~200 Hz with raw sensors
     navdata_options: int = DEFAULT_DEMO_OPTIONS  # bit mask of option tags requested in demo mode
     drone_config: dict[str, str] = field(default_factory=lambda: dict(DEFAULT_DRONE_CONFIG))
+    # Multi-configuration mode (SDK 2): (session, profile, application) ids, 8 hex digits each, sent as
+    # AT*CONFIG_IDS before every CONFIG. None: single-configuration mode, as node-ar-drone and pyardrone use.
+    config_ids: tuple[str, str, str] | None = None
     send_rate_hz: float = 30.0  # [Hz] 10-100: AT sender loop (the SDK: 50 Hz, tum_ardrone: >= 9 Hz)
     command_timeout_ms: float = 150.0  # [ms] 20-1000: an older control/command becomes hover (PCMD flag 0)
     navdata_retrigger_s: float = 1.0  # [s] 0.1-10: resend the navdata trigger after this much silence
@@ -90,6 +93,11 @@ class LinkConfig:
         _check("emergency_ticks", self.emergency_ticks, 1, 100, "ticks", integer=True)
         _check("takeoff_min_battery_pct", self.takeoff_min_battery_pct, 0, 100, "%")
         _check("stale_sequence_window", self.stale_sequence_window, 1, 1 << 30, "packets", integer=True)
+        if self.config_ids is not None and (
+            len(self.config_ids) != 3
+            or not all(len(i) == 8 and all(c in "0123456789abcdefABCDEF" for c in i) for i in self.config_ids)
+        ):
+            raise LinkConfigError(f"link.config_ids {self.config_ids!r} must be three 8-hex-digit ids")
         for key, value in self.drone_config.items():
             # Exactly the encoder's rules (str, printable ASCII without '"', "section:key"): an entry it refuses
             # would make every sender tick raise and the link crash-loop.

@@ -263,6 +263,8 @@ class LinkCore:
             # Config handshake: one CONFIG in flight at a time, resent when its ack does not come.
             if self._config_phase is ConfigPhase.IDLE and self._config_queue and not self._want_ack_clear:
                 key, value = self._config_queue[0]
+                if self.cfg.config_ids is not None:
+                    cmds.append(enc.config_ids(*self.cfg.config_ids))
                 cmds.append(enc.config(key, value))
                 self._config_in_flight = (key, value)
                 self._config_phase = ConfigPhase.WAIT_ACK
@@ -272,6 +274,8 @@ class LinkCore:
                 and now_ns - self._config_sent_ns > self.cfg.config_ack_timeout_s * NS_PER_S
                 and self._config_in_flight is not None
             ):
+                if self.cfg.config_ids is not None:
+                    cmds.append(enc.config_ids(*self.cfg.config_ids))
                 cmds.append(enc.config(*self._config_in_flight))
                 self._config_sent_ns = now_ns
                 self.counters.config_resends += 1

@@ -224,3 +224,28 @@ def test_video_status_and_recovery(drone, link) -> None:
     for _ in range(5):
         drone.send_raw_navdata(b"\x88\x77\x66\x55" + b"\xff" * 40)
     wait_until(lambda: status.get().navdata_bad >= bad + 5, 10, "bad navdata counted")
+
+
+def test_full_mode_navdata_carries_raw_sensors(drone, router_endpoint, bus_factory) -> None:
+    bus = bus_factory("tester")
+    nav = bus.subscribe_fifo("link/navdata", Navdata, maxlen=10_000)
+    status = bus.subscribe_latest("link/status", LinkStatus)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "dronestab", "link", "--drone", "127.0.0.1", "--no-video", "--navdata-mode", "full",
+         "--navdata-port", str(drone.navdata_port), "--at-port", str(drone.at_port), "--connect", router_endpoint],
+        env={**os.environ, "RUST_LOG": "error"},
+    )  # fmt: skip
+    try:
+        wait_until(lambda: drone.config.get("general:navdata_demo") == "FALSE", 20, "full-mode CONFIG")
+        assert "general:navdata_options" not in drone.config
+        m = None
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and (m is None or m.acc_body is None):
+            m = nav.get(timeout=1.0)
+        assert m is not None and m.acc_body is not None and m.gyro_body is not None and m.pressure_pa is not None
+        wait_until(lambda: (s := status.get()) is not None and s.navdata_mode == "full" and s.navdata_rate_hz > 150,
+                   10, "~200 Hz full-mode navdata")  # fmt: skip
+        assert not drone.video_client_connected
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=15) == 0
