@@ -1096,8 +1096,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         drone.stop()
         stats = drone.video_stats
         logger.info(
-            "stopped: %d AT datagrams, %d navdata packets, %d video frames (%.2f ms mean encode)",
-            len(drone.received), drone.navdata_sent, stats.frames_queued, stats.mean_encode_ms,
+            "stopped: %d AT datagrams, %d navdata packets, %d video frames encoded (%.2f ms mean), %d sent",
+            len(drone.received), drone.navdata_sent, stats.frames_encoded, stats.mean_encode_ms, stats.frames_queued,
         )  # fmt: skip
     return 0
 
