@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
@@ -79,6 +80,27 @@ def cmd_link_inspect(args: argparse.Namespace) -> int:
     return inspect_file(args.file)
 
 
+def cmd_ctl(args: argparse.Namespace) -> int:
+    from dronestab.bus import Bus
+    from services.ops import ctl
+
+    try:
+        values = [float(v) for v in args.values]
+    except ValueError:
+        print(f"dronestab ctl {args.verb}: arguments must be numbers, got {' '.join(args.values)}", file=sys.stderr)
+        return 2
+    if args.verb != "status":
+        try:
+            ctl.build_request(args.verb, values, args.timeout)
+        except ValueError as exc:
+            print(f"dronestab ctl {args.verb}: {exc}", file=sys.stderr)
+            return 2
+    with Bus.open(_bus_options(args), args.drone_id, f"ctl-{os.getpid()}") as bus:  # type: ignore[arg-type]
+        if args.verb == "status":
+            return ctl.status(bus, sys.stdout)
+        return ctl.send(bus, args.verb, values, args.timeout, sys.stdout)
+
+
 def cmd_router(args: argparse.Namespace) -> int:
     from dronestab.bus import open_router
 
@@ -144,6 +166,17 @@ def build_parser() -> argparse.ArgumentParser:
     insp = link_sub.add_parser("inspect", help="decode a navdata capture or PaVE stream file to JSON lines")
     insp.add_argument("file", type=Path)
     insp.set_defaults(func=cmd_link_inspect)
+
+    ctl_p = sub.add_parser("ctl", help="operator requests: takeoff, land, emergency, trim, goto, status, ...")
+    ctl_p.add_argument(
+        "verb",
+        choices=("takeoff", "land", "emergency", "trim", "calibrate_magneto", "init", "keyframe", "hold", "goto",
+                 "push", "status"),
+    )  # fmt: skip
+    ctl_p.add_argument("values", nargs="*", help="goto X Y Z YAW_DEG | push DX DY")
+    ctl_p.add_argument("--timeout", type=float, default=10.0, help="[s] how long the service may take (default 10)")
+    _add_bus_args(ctl_p)
+    ctl_p.set_defaults(func=cmd_ctl)
 
     router = sub.add_parser("router", help="a Zenoh router (hub of the bus; every service connects to it)")
     router.add_argument(

@@ -1,0 +1,1 @@
+"""Operator tools: `dronestab ctl` requests and the one-screen status."""
