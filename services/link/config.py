@@ -98,6 +98,9 @@ class LinkConfig:
             or not all(len(i) == 8 and all(c in "0123456789abcdefABCDEF" for c in i) for i in self.config_ids)
         ):
             raise LinkConfigError(f"link.config_ids {self.config_ids!r} must be three 8-hex-digit ids")
+        for key in ("general:navdata_demo", "general:navdata_options"):
+            if key in self.drone_config:
+                raise LinkConfigError(f"link.drone_config must not set {key}: use navdata_mode / navdata_options")
         for key, value in self.drone_config.items():
             # Exactly the encoder's rules (str, printable ASCII without '"', "section:key"): an entry it refuses
             # would make every sender tick raise and the link crash-loop.

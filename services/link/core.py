@@ -192,7 +192,7 @@ class LinkCore:
         if last is None or seq > last:
             self._last_seq = seq
             return True
-        if last - seq > self.cfg.stale_sequence_window or (bootstrap and seq <= 1):
+        if last - seq > self.cfg.stale_sequence_window or (bootstrap and seq <= 1 < last):
             # The drone restarted its counter (reboot, or a fresh navdata session): start over.
             self.counters.navdata_resets += 1
             self._last_seq = seq
