@@ -12,6 +12,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 
 log = logging.getLogger("dronestab")
@@ -101,6 +102,36 @@ def cmd_ctl(args: argparse.Namespace) -> int:
         return ctl.send(bus, args.verb, values, args.timeout, sys.stdout)
 
 
+def cmd_up(args: argparse.Namespace) -> int:
+    from services.supervisor.supervisor import ServiceSpec, Supervisor, dronestab_argv
+
+    listen = tuple(args.listen or ("tcp/127.0.0.1:7447",))
+    connect = tuple(args.connect or listen)
+    specs: list[ServiceSpec] = []
+    if args.fake_drone:
+        address = "127.0.0.1"
+        specs.append(ServiceSpec("fakedrone", (sys.executable, "-m", "services.link.fakedrone", "--address", address)))
+    elif args.sim:
+        address = args.sim_address
+        specs.append(ServiceSpec("sim", dronestab_argv("sim", "--scene", args.sim, "--address", address)))
+    else:
+        address = args.drone
+    specs.append(ServiceSpec("link", dronestab_argv("link", "--drone", address)))
+    if args.record:
+        specs.append(ServiceSpec("view", dronestab_argv("view", "--save", str(args.record))))
+    if args.mcap:
+        specs.append(ServiceSpec("record", dronestab_argv("record", str(args.mcap))))
+    run_dir = args.run_dir or Path("out/runs") / time.strftime("%Y%m%d-%H%M%S")
+    sup = Supervisor(specs, router_listen=listen, connect=connect, drone_id=args.drone_id, run_dir=run_dir)
+
+    def handler(signum: int, frame: object) -> None:
+        sup.stop_requested.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return sup.run(duration_s=args.duration)
+
+
 def cmd_router(args: argparse.Namespace) -> int:
     from dronestab.bus import open_router
 
@@ -177,6 +208,21 @@ def build_parser() -> argparse.ArgumentParser:
     ctl_p.add_argument("--timeout", type=float, default=10.0, help="[s] how long the service may take (default 10)")
     _add_bus_args(ctl_p)
     ctl_p.set_defaults(func=cmd_ctl)
+
+    up = sub.add_parser("up", help="the supervisor: start every service as its own process, watch, restart")
+    target = up.add_mutually_exclusive_group()
+    target.add_argument("--sim", metavar="SCENE", help="fly the simulator in SCENE (e.g. college-room)")
+    target.add_argument("--drone", default="192.168.1.1", help="fly the real drone at this address")
+    target.add_argument("--fake-drone", action="store_true", help="the scripted fake drone (protocol tests)")
+    up.add_argument("--sim-address", default="127.0.0.1", help="loopback address of the simulated drone")
+    up.add_argument("--record", type=Path, metavar="FILE.rrd", help="also record a rerun recording")
+    up.add_argument("--mcap", type=Path, metavar="FILE.mcap", help="also record every bus message to MCAP")
+    up.add_argument("--duration", type=float, help="[s] land and stop after this long")
+    up.add_argument("--drone-id", default="ardrone", help="key prefix dronestab/<id>/")
+    up.add_argument("--listen", action="append", metavar="ENDPOINT", help="router endpoint (tcp/127.0.0.1:7447)")
+    up.add_argument("--connect", action="append", metavar="ENDPOINT", help="endpoint the services connect to")
+    up.add_argument("--run-dir", type=Path, help="where run.log goes (default out/runs/<time>)")
+    up.set_defaults(func=cmd_up)
 
     router = sub.add_parser("router", help="a Zenoh router (hub of the bus; every service connects to it)")
     router.add_argument(

@@ -108,6 +108,7 @@ class LinkCore:
         self._want_ack_clear = False
         self._comwdg_due = False
         self._takeoff_wanted = False
+        self._state_known = False  # no REF is sent before the first navdata says whether the drone flies
         self._select_plan: deque[bool] = deque()  # REF SELECT bit for the coming ticks (emergency edges)
         self._last_select = False
         self._oneshots: list[Callable[[AtEncoder], str]] = []
@@ -169,6 +170,14 @@ class LinkCore:
             else:
                 t_sample = receipt_ns - self.clock.min_latency_ns
             demo = packet.demo
+            if not self._state_known:
+                # The first packet tells whether the drone is already flying (the link restarted mid-flight):
+                # adopt it, so the REF we start sending keeps it in the air instead of landing it.
+                self._state_known = True
+                flying = bool(state & nd.ArdroneState.FLY) and not state & nd.ArdroneState.EMERGENCY
+                self._takeoff_wanted = self._takeoff_wanted or flying
+                if flying:
+                    log.info("drone already flying at link start: keeping it in the air")
             if demo is not None:
                 msg = navdata_to_message(packet, t_sample)
                 self._snapshot = DroneSnapshot(
@@ -283,7 +292,8 @@ class LinkCore:
                 cmds.append(enc.ctrl(CtrlMode.ACK, 0))
             emergency = self._select_plan.popleft() if self._select_plan else False
             self._last_select = emergency
-            cmds.append(enc.ref(takeoff=self._takeoff_wanted and not emergency, emergency=emergency))
+            if self._state_known or emergency:
+                cmds.append(enc.ref(takeoff=self._takeoff_wanted and not emergency, emergency=emergency))
             pcmd = self._fresh_pcmd(now_ns)
             cmds.append(enc.hover() if pcmd is None else enc.pcmd(*pcmd))
             if self._comwdg_due:

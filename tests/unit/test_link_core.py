@@ -142,6 +142,12 @@ def core() -> LinkCore:
     return LinkCore(LinkConfig())
 
 
+def seen_landed(core: LinkCore) -> LinkCore:
+    """Feed one landed packet: before the first navdata the core sends no REF at all."""
+    core.on_navdata(packet(1), T0 - 10 * MS)
+    return core
+
+
 # --- handshake --------------------------------------------------------------------------------------------------
 
 
@@ -311,6 +317,7 @@ def test_every_tick_has_one_ref_and_one_pcmd_and_sequences_strictly_increase(cor
 
 
 def test_ref_land_takeoff_and_back(core: LinkCore) -> None:
+    seen_landed(core)
     assert only(commands(core.tick(T0)), "REF").args == (REF_LAND,)
     core.set_takeoff(True)
     assert only(commands(core.tick(T0 + 30 * MS)), "REF").args == (REF_TAKEOFF,)
@@ -327,6 +334,7 @@ def test_ref_land_takeoff_and_back(core: LinkCore) -> None:
 @pytest.mark.parametrize("n_ticks", [1, 5, 7])
 def test_emergency_bit_for_exactly_emergency_ticks(n_ticks: int) -> None:
     core = LinkCore(LinkConfig(emergency_ticks=n_ticks))
+    core.on_navdata(packet(1), T0 - 10 * MS)
     core.set_takeoff(True)
     core.set_command(ControlCommand(hover=False, roll=0.5, t_sample_ns=T0), T0)
     core.trigger_emergency()
@@ -341,7 +349,7 @@ def test_emergency_bit_for_exactly_emergency_ticks(n_ticks: int) -> None:
 
 
 def test_takeoff_request_during_the_emergency_ticks_does_not_set_start() -> None:
-    core = LinkCore(LinkConfig(emergency_ticks=3))
+    core = seen_landed(LinkCore(LinkConfig(emergency_ticks=3)))
     core.trigger_emergency()
     core.set_takeoff(True)  # e.g. a racing ops request
     refs = [only(commands(core.tick(T0 + k * MS)), "REF").args[0] for k in range(5)]
@@ -349,7 +357,7 @@ def test_takeoff_request_during_the_emergency_ticks_does_not_set_start() -> None
 
 
 def test_second_emergency_request_makes_its_own_edge() -> None:
-    core = LinkCore(LinkConfig(emergency_ticks=3))
+    core = seen_landed(LinkCore(LinkConfig(emergency_ticks=3)))
     core.trigger_emergency()
     first = [only(commands(core.tick(T0 + k * MS)), "REF").args[0] for k in range(2)]
     core.trigger_emergency()  # while the SELECT bit is still high
@@ -362,7 +370,7 @@ def test_second_emergency_request_makes_its_own_edge() -> None:
 
 
 def test_emergency_request_right_after_the_last_select_tick_still_gets_a_gap() -> None:
-    core = LinkCore(LinkConfig(emergency_ticks=2))
+    core = seen_landed(LinkCore(LinkConfig(emergency_ticks=2)))
     core.trigger_emergency()
     assert [only(commands(core.tick(T0 + k * MS)), "REF").args[0] for k in range(2)] == [REF_EMERGENCY] * 2
     core.trigger_emergency()  # the plan is used up but the last REF had SELECT high
@@ -690,3 +698,20 @@ def test_wait_for_already_true_returns_at_once(core: LinkCore) -> None:
     begin = time.monotonic()
     assert core.wait_for(lambda snap: snap.major == nd.CtrlStateMajor.LANDED, timeout_s=5.0)
     assert time.monotonic() - begin < 0.5
+
+
+def test_no_ref_before_the_first_navdata_and_a_flying_drone_is_kept_flying() -> None:
+    """A link (re)started while the drone flies must not send REF land before it knows the drone's state."""
+    core = LinkCore(LinkConfig())
+    first = commands(core.tick(T0))
+    assert named(first, "REF") == [] and only(first, "PCMD").args == (0, 0, 0, 0, 0)
+    flying = LANDED_DEMO | S_.FLY
+    core.on_navdata(packet(1, state=flying, major=nd.CtrlStateMajor.HOVERING), T0 + 5 * MS)
+    assert only(commands(core.tick(T0 + 30 * MS)), "REF").args == (REF_TAKEOFF,)
+    # A landed drone at start: REF land, and an emergency still goes out before any navdata.
+    landed = LinkCore(LinkConfig())
+    landed.on_navdata(packet(1), T0)
+    assert only(commands(landed.tick(T0 + 30 * MS)), "REF").args == (REF_LAND,)
+    blind = LinkCore(LinkConfig())
+    blind.trigger_emergency()
+    assert only(commands(blind.tick(T0)), "REF").args == (REF_EMERGENCY,)

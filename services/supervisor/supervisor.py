@@ -1,0 +1,232 @@
+"""`dronestab up`: launches every service as its own OS process, watches them, restarts the ones that crash.
+
+Role and threads: the main thread runs `Supervisor.run()`; one thread per child waits on its exit and turns it into
+an event on a queue; one thread per child copies its output to the run's single log stream with a `[name]`
+prefix (and to `run.log` in the run folder). The supervisor also holds the bus router (an in-process router-mode
+Zenoh session) so the services find each other, and a bus session of its own to watch liveliness tokens and to
+land the drone before stopping.
+
+Policy: a service that exits is restarted with bounded exponential backoff (0.5 s doubling to 8 s); one that
+exits more than `max_restarts` times within `restart_window_s` is reported and left down while the rest keep
+running. SIGINT/SIGTERM or the end of `--duration`: if the drone is flying, land it first (wait for LANDED, bounded),
+then stop services in reverse start order (SIGTERM, then SIGKILL after a grace period). Exit status 1 if any
+service failed for good or exited non-zero at stop.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TextIO
+
+log = logging.getLogger(__name__)
+
+BACKOFF_START_S = 0.5  # [s] first restart delay
+BACKOFF_MAX_S = 8.0  # [s] longest restart delay
+STOP_GRACE_S = 5.0  # [s] SIGTERM → SIGKILL
+LAND_TIMEOUT_S = 15.0  # [s] how long to wait for LANDED before stopping anyway
+
+
+@dataclass(frozen=True)
+class ServiceSpec:
+    """One service process: its name (also its liveliness token `alive/<name>`) and its command line."""
+
+    name: str
+    argv: tuple[str, ...]
+    restart: bool = True
+
+
+@dataclass
+class _Child:
+    spec: ServiceSpec
+    proc: subprocess.Popen[bytes] | None = None
+    starts: int = 0
+    exits: deque[float] = field(default_factory=deque)
+    next_start: float = 0.0
+    backoff_s: float = BACKOFF_START_S
+    failed: bool = False
+    stopping: bool = False
+
+
+def dronestab_argv(*args: str) -> tuple[str, ...]:
+    """The command line of a dronestab subcommand run with this interpreter."""
+    return (sys.executable, "-m", "dronestab", *args)
+
+
+class Supervisor:
+    """Starts, watches and stops the services of one drone."""
+
+    def __init__(
+        self,
+        specs: list[ServiceSpec],
+        *,
+        router_listen: tuple[str, ...],
+        connect: tuple[str, ...],
+        drone_id: str,
+        run_dir: Path,
+        max_restarts: int = 5,
+        restart_window_s: float = 60.0,
+        out: TextIO | None = None,
+    ) -> None:
+        self.children = [_Child(s) for s in specs]
+        self.router_listen = router_listen
+        self.connect = connect
+        self.drone_id = drone_id
+        self.run_dir = run_dir
+        self.max_restarts = max_restarts
+        self.restart_window_s = restart_window_s
+        self.out = out or sys.stdout
+        self.events: queue.Queue[tuple[str, object]] = queue.Queue()
+        self._log_lock = threading.Lock()
+        self._log_file: TextIO | None = None
+        self.stop_requested = threading.Event()
+
+    # --- output ----------------------------------------------------------------------------------------------
+    def say(self, name: str, line: str) -> None:
+        text = f"[{name}] {line.rstrip()}\n"
+        with self._log_lock:
+            self.out.write(text)
+            self.out.flush()
+            if self._log_file is not None:
+                self._log_file.write(f"{time.strftime('%H:%M:%S')} {text}")
+                self._log_file.flush()
+
+    def _pump_output(self, name: str, stream: object) -> None:
+        assert hasattr(stream, "readline")
+        for raw in iter(stream.readline, b""):
+            self.say(name, raw.decode("utf-8", "replace"))
+
+    # --- children --------------------------------------------------------------------------------------------
+    def _argv(self, spec: ServiceSpec) -> list[str]:
+        argv = list(spec.argv)
+        if argv[:3] == [sys.executable, "-m", "dronestab"] and spec.name not in ("router",):
+            for ep in self.connect:
+                argv += ["--connect", ep]
+            argv += ["--drone-id", self.drone_id]
+        return argv
+
+    def _start(self, child: _Child) -> None:
+        spec = child.spec
+        env = {**os.environ, "RUST_LOG": os.environ.get("RUST_LOG", "error"), "PYTHONUNBUFFERED": "1"}
+        child.proc = subprocess.Popen(
+            self._argv(spec), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, start_new_session=True
+        )
+        child.starts += 1
+        proc = child.proc
+        threading.Thread(target=self._pump_output, args=(spec.name, proc.stdout), daemon=True).start()
+
+        def wait_exit() -> None:
+            rc = proc.wait()
+            self.events.put(("exit", (child, proc, rc)))
+
+        threading.Thread(target=wait_exit, daemon=True).start()
+        what = "started" if child.starts == 1 else f"restarted (start #{child.starts})"
+        self.say("supervisor", f"{spec.name} {what}, pid {proc.pid}")
+
+    def _on_exit(self, child: _Child, proc: subprocess.Popen[bytes], rc: int) -> None:
+        if proc is not child.proc or child.stopping:
+            return
+        now = time.monotonic()
+        child.exits.append(now)
+        while child.exits and child.exits[0] < now - self.restart_window_s:
+            child.exits.popleft()
+        if not child.spec.restart:
+            self.say("supervisor", f"{child.spec.name} exited with {rc} (not restarted)")
+            child.failed = rc != 0
+            child.proc = None
+            return
+        if len(child.exits) > self.max_restarts:
+            child.failed = True
+            child.proc = None
+            self.say("supervisor", f"{child.spec.name} exited with {rc} {len(child.exits)} times within "
+                                   f"{self.restart_window_s:.0f} s: left down, the rest keep running")  # fmt: skip
+            return
+        child.next_start = now + child.backoff_s
+        self.say("supervisor", f"{child.spec.name} exited with {rc}; restarting in {child.backoff_s:.1f} s")
+        child.backoff_s = min(child.backoff_s * 2, BACKOFF_MAX_S)
+        child.proc = None
+
+    # --- run -------------------------------------------------------------------------------------------------
+    def run(self, duration_s: float | None = None) -> int:
+        from dronestab.bus import Bus, BusOptions, open_router
+
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self._log_file = (self.run_dir / "run.log").open("a")
+        deadline = None if duration_s is None else time.monotonic() + duration_s
+        with open_router(self.router_listen):
+            self.say("supervisor", f"bus router on {', '.join(self.router_listen)}; logs in {self.run_dir}/run.log")
+            bus = Bus.open(BusOptions(connect=self.connect), self.drone_id, "supervisor")
+            rc = 1
+            try:
+                for child in self.children:
+                    self._start(child)
+                self._watch(deadline)
+                self._land_if_flying(bus)
+            finally:
+                rc = self._stop_all()
+                bus.close()
+        if self._log_file is not None:
+            self._log_file.close()
+        return rc
+
+    def _watch(self, deadline: float | None) -> None:
+        while not self.stop_requested.is_set():
+            now = time.monotonic()
+            if deadline is not None and now >= deadline:
+                self.say("supervisor", "duration reached")
+                return
+            for child in self.children:
+                if child.proc is None and not child.failed and child.next_start and now >= child.next_start:
+                    child.next_start = 0.0
+                    self._start(child)
+            try:
+                kind, payload = self.events.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            if kind == "exit":
+                assert isinstance(payload, tuple)
+                exited_child, exited_proc, code = payload
+                self._on_exit(exited_child, exited_proc, int(code))
+
+    def _land_if_flying(self, bus: object) -> None:
+        from dronestab.bus import Bus
+        from schemas import Navdata
+
+        assert isinstance(bus, Bus)
+        nav = bus.subscribe_latest("link/navdata", Navdata)
+        m, _ = nav.wait_newer(0, timeout=1.0)
+        if m is None or not m.flying:
+            return
+        self.say("supervisor", "drone is flying: landing before stopping")
+        reply = bus.request("land", timeout_s=LAND_TIMEOUT_S)
+        self.say("supervisor", f"land: {'ok' if reply.ok else 'FAILED'}: {reply.message}")
+
+    def _stop_all(self) -> int:
+        rc = 0
+        for child in reversed(self.children):
+            child.stopping = True
+            proc = child.proc
+            if proc is None:
+                rc |= int(child.failed)
+                continue
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+            try:
+                code = proc.wait(timeout=STOP_GRACE_S)
+            except subprocess.TimeoutExpired:
+                self.say("supervisor", f"{child.spec.name} ignored SIGTERM for {STOP_GRACE_S:.0f} s: killing it")
+                proc.kill()
+                code = proc.wait()
+            self.say("supervisor", f"{child.spec.name} stopped ({code})")
+            if code not in (0, -signal.SIGTERM) or child.failed:
+                rc = 1
+        return rc
