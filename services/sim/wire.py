@@ -305,7 +305,11 @@ class DroneModel(Protocol):
 
     def frame(self, t: float) -> npt.NDArray[np.uint8]:
         """The front camera image exposed at t: gray (360, 640) uint8 (bgr24 (360, 640, 3) is accepted too).
-        The server encodes it before the next call, so the array may be reused by the model afterwards."""
+        The server encodes it before the next call, so the array may be reused by the model afterwards.
+
+        A model whose image takes long to make may instead provide `prepare_frame(t) -> Callable[[], image]`:
+        the server calls it under the lock (it should only capture what the exposure needs, e.g. camera poses)
+        and calls the returned function outside the lock, so rendering never delays navdata or AT handling."""
 
 
 class NavdataMode(Enum):
@@ -1318,10 +1322,16 @@ class DroneWireServer:
                 if next_frame < now:  # fell behind: skip frame slots rather than burst
                     next_frame = now + period
                 t0 = time.perf_counter()
+                prepare = getattr(self.model, "prepare_frame", None)
                 with self._lock:
                     exposure, t = self._now_locked()
                     self.model.advance(t)
-                    image = self.model.frame(t)
+                    if prepare is None:
+                        image = self.model.frame(t)
+                    else:
+                        render = prepare(t)  # under the lock: capture the camera pose(s) only
+                if prepare is not None:
+                    image = render()  # outside the lock: rendering never delays navdata or AT commands
                 units = encoder.encode(image)
                 elapsed = time.perf_counter() - t0
                 self.video_stats.frames_encoded += 1

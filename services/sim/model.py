@@ -1,0 +1,200 @@
+"""`SimModel`: the simulator's `DroneModel` — firmware + physics + sensors (`SimDrone`) and the front camera
+(`Renderer`) behind the drone side of the wire protocol (`DroneWireServer`).
+
+Called by the wire server's threads with its lock held (see `services/sim/wire.py`): `advance(t)` steps the
+physics in fixed steps up to server time t (sim time == server time), writing every step to the optional ground
+truth sink (TUM trajectory file); the `on_*` methods hand parsed AT commands to the firmware (which applies them
+after the command latency); `state_bits`/`option` build navdata from the latest `NavdataValues` (measured the
+navdata latency ago, as the real WiFi link delivers them); `prepare_frame(t)` captures the exposure's camera poses
+under the lock and returns a closure that renders outside it. The video latency is the wire server's
+(`NetworkConfig.video_latency_s`): a frame exposed at t carries PaVE timestamp t and leaves at t + latency.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from typing import Final
+
+import numpy as np
+import numpy.typing as npt
+
+from services.link import navdata as nd
+from services.link.navdata import ArdroneState, OptionTag
+from services.sim.drone import NavdataValues, SimDrone, Truth
+from services.sim.renderer import Renderer
+from services.sim.wire import zero_option
+
+EXPOSURE_S: Final = 1.0 / 60.0  # [s] front-camera exposure used for motion blur (indoor light, 30 fps sensor)
+TIME_WRAP_S: Final = 2048  # the navdata time option's 11-bit seconds
+Image = npt.NDArray[np.uint8]
+
+
+class SimModel:
+    """Adapts one SimDrone (+ its renderer) to the wire server's DroneModel protocol."""
+
+    def __init__(
+        self,
+        drone: SimDrone,
+        renderer: Renderer | None,
+        *,
+        on_step: Callable[[Truth], None] | None = None,
+        noise_seed: int = 0,
+    ) -> None:
+        self.drone = drone
+        self.renderer = renderer
+        self.on_step = on_step
+        self._nav: NavdataValues | None = None
+        self._nav_t = -1.0
+        self._rng = np.random.default_rng(noise_seed)
+        self._blank: Image = np.zeros((360, 640), np.uint8)
+        self.camera_covered = False  # scenario hook: black frames (lens covered)
+        self.camera_frozen = False  # scenario hook: the last image again (frozen video)
+        self._last_image: Image = self._blank
+        self.on_exposure: Callable[[Truth], None] | None = None  # ground truth at each exposure (mid-exposure)
+
+    # --- time --------------------------------------------------------------------------------------------------
+    def advance(self, t: float) -> None:
+        drone = self.drone
+        h = drone.config.physics_dt_s
+        if self.on_step is None:
+            if t > drone.t:
+                drone.step(t - drone.t)
+            return
+        while drone.t + h / 2 <= t:
+            drone.step(h)
+            self.on_step(drone.truth())
+
+    # --- inputs ------------------------------------------------------------------------------------------------
+    def on_ref(self, value: int, t: float) -> None:
+        self.drone.on_ref(value)
+
+    def on_pcmd(
+        self,
+        flag: int,
+        roll: float,
+        pitch: float,
+        gaz: float,
+        yaw: float,
+        t: float,
+        *,
+        psi: float | None = None,
+        psi_accuracy: float | None = None,
+    ) -> None:
+        self.drone.on_pcmd(flag, roll, pitch, gaz, yaw)
+
+    def on_ftrim(self, t: float) -> None:
+        self.drone.on_ftrim()
+
+    def on_calib(self, t: float) -> None:
+        self.drone.on_calib(0)
+
+    def on_config(self, key: str, value: str, t: float) -> None:
+        self.drone.on_config(key, value)
+
+    def on_at_traffic(self, t: float) -> None:
+        self.drone.on_at_traffic()
+
+    def on_reboot(self, t: float) -> None:
+        # A reboot of the simulated drone keeps the physics (it is where it is) but not the protocol state,
+        # which the wire server resets; the firmware's flight state is left to the physics (it lands).
+        self.drone.on_ref(0)
+
+    # --- navdata -----------------------------------------------------------------------------------------------
+    def _values(self, t: float) -> NavdataValues:
+        if self._nav is None or t != self._nav_t:
+            self._nav = self.drone.navdata_values()
+            self._nav_t = t
+        return self._nav
+
+    def state_bits(self, t: float) -> ArdroneState:
+        return self._values(t).state
+
+    def option(self, tag: int, t: float) -> bytes | None:
+        v = self._values(t)
+        if tag == OptionTag.DEMO:
+            return nd.Demo(
+                ctrl_state=v.ctrl_state,
+                vbat_flying_percentage=v.battery_percent,
+                theta=v.theta_mdeg,
+                phi=v.phi_mdeg,
+                psi=v.psi_mdeg,
+                altitude=v.altitude_mm,
+                vx=v.vx_mm_s,
+                vy=v.vy_mm_s,
+                vz=v.vz_mm_s,
+                num_frames=0,
+                detection_raw=bytes(nd.Demo.SIZE - 44),
+            ).pack()
+        if tag == OptionTag.TIME:
+            whole = math.floor(v.drone_time_s)
+            micros = min(999_999, int((v.drone_time_s - whole) * 1e6))
+            return nd.Time.from_parts(whole % TIME_WRAP_S, micros).pack()
+        if tag == OptionTag.RAW_MEASURES:
+            raw = nd.RawMeasures.unpack(zero_option(tag))
+            return dataclasses.replace(raw, vbat_raw=v.vbat_mv, alt_temp_raw=v.altitude_raw_mm).pack()
+        if tag == OptionTag.PHYS_MEASURES:
+            phys = nd.PhysMeasures.unpack(zero_option(tag))
+            return dataclasses.replace(phys, phys_accs=v.phys_accs_mg, phys_gyros=v.phys_gyros_deg_s).pack()
+        if tag == OptionTag.EULER_ANGLES:
+            return nd.EulerAngles(theta_a=v.theta_a_mdeg, phi_a=v.phi_a_mdeg).pack()
+        if tag == OptionTag.ALTITUDE:
+            alt = nd.Altitude.unpack(zero_option(tag))
+            return dataclasses.replace(
+                alt,
+                altitude_vision=v.altitude_mm,
+                altitude_vz=v.altitude_vz_mm_s,
+                altitude_ref=v.altitude_ref_mm,
+                altitude_raw=v.altitude_raw_mm,
+            ).pack()
+        if tag == OptionTag.PRESSURE_RAW:
+            pr = nd.PressureRaw.unpack(zero_option(tag))
+            return dataclasses.replace(pr, pressure=v.pressure_pa, temperature=v.pressure_temperature_raw).pack()
+        if tag == OptionTag.MAGNETO:
+            mag = nd.Magneto.unpack(zero_option(tag))
+            mx, my, mz = v.magneto_counts
+            return dataclasses.replace(
+                mag,
+                mx=mx,
+                my=my,
+                mz=mz,
+                magneto_raw=v.magneto_mg,
+                magneto_rectified=v.magneto_rectified_mg,
+                magneto_offset=v.magneto_offset_mg,
+                heading_unwrapped=v.heading_magneto_unwrapped_deg,
+                heading_gyro_unwrapped=v.heading_gyro_unwrapped_deg,
+                heading_fusion_unwrapped=v.heading_fusion_unwrapped_deg,
+                magneto_calibration_ok=v.magneto_calibration_ok,
+            ).pack()
+        if tag == OptionTag.WIND_SPEED:
+            wind = nd.WindSpeed.unpack(zero_option(tag))
+            return dataclasses.replace(wind, wind_speed=v.wind_speed_m_s, wind_angle=v.wind_angle_deg).pack()
+        return None
+
+    # --- camera ------------------------------------------------------------------------------------------------
+    def prepare_frame(self, t: float) -> Callable[[], Image]:
+        """Capture the exposure (camera poses at its start, middle and end) now; render later, outside the lock."""
+        if self.renderer is None or self.camera_covered:
+            return lambda: self._blank
+        if self.camera_frozen:
+            frozen = self._last_image
+            return lambda: frozen
+        drone = self.drone
+        if self.on_exposure is not None:
+            self.on_exposure(drone.truth())
+        mid = drone.camera_pose(-EXPOSURE_S / 2)
+        start = drone.camera_pose(-EXPOSURE_S)
+        end = drone.camera_pose(0.0)
+        renderer = self.renderer
+        rng = self._rng
+
+        def render() -> Image:
+            image = renderer.render(mid, motion=(start, end), rng=rng)
+            self._last_image = image
+            return image
+
+        return render
+
+    def frame(self, t: float) -> Image:
+        return self.prepare_frame(t)()

@@ -1,0 +1,243 @@
+"""`dronestab sim`: the simulated AR.Drone 2 as a process — wire server + SimDrone + renderer + ground truth.
+
+Threads: the wire server's own (navdata, AT, video, tcp; see wire.py); one `sim-truth` thread that, every
+`truth_period_s`, advances the model to now (under the server lock), publishes `sim/truth`, publishes the truth
+captured at each camera exposure, and fires due scenario events; Zenoh's threads serve `ops/push`.
+Ground truth also goes, at every physics step, to a TUM trajectory file (`timestamp x y z qx qy qz qw`, the
+timestamp in bus-clock seconds). Nothing but evaluation and viewers may read it.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+import tomllib
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO
+
+from schemas.geometry import Pose, Quat, Vec3
+from schemas.ops import OpsReply, OpsRequest
+from schemas.sim_truth import SimTruth
+from services.sim.config import SimConfig, WindConfig
+from services.sim.drone import SimDrone, Truth
+from services.sim.model import SimModel
+from services.sim.renderer import Renderer
+from services.sim.scene import Scene, load_scene
+from services.sim.wire import DroneWireServer, NetworkConfig
+from services.vision.camera import FovCamera
+
+log = logging.getLogger(__name__)
+
+SERVICE_NAME = "sim"
+TRUTH_PERIOD_S = 0.01  # [s] sim/truth at 100 Hz (plus one message per camera exposure)
+PUSH_LIMIT_M = 2.0  # [m] largest push a request may ask for
+
+
+class ScenarioError(ValueError):
+    """A scenario file that cannot be used; the message names the event and the key."""
+
+
+@dataclass(frozen=True)
+class ScenarioEvent:
+    """One timed disturbance: at `t_s` after the simulator started."""
+
+    t_s: float
+    push_m: tuple[float, float] | None = None  # [m] world-frame push (dx, dy)
+    wind_mean_mps: float | None = None  # [m/s] new mean wind speed
+    camera: str | None = None  # "normal", "covered" (black frames) or "frozen"
+
+
+def load_scenario(path: Path) -> list[ScenarioEvent]:
+    """Parse a TOML scenario: `[[events]]` tables with `t` [s] and one of push=[dx,dy], wind_mean_mps, camera."""
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ScenarioError(f"scenario {path}: {exc}") from exc
+    events = []
+    for i, ev in enumerate(data.get("events", [])):
+        where = f"scenario {path} events[{i}]"
+        unknown = set(ev) - {"t", "push", "wind_mean_mps", "camera"}
+        if unknown:
+            raise ScenarioError(f"{where}: unknown key(s) {sorted(unknown)} (known: t, push, wind_mean_mps, camera)")
+        t = ev.get("t")
+        if not isinstance(t, int | float) or t < 0:
+            raise ScenarioError(f"{where}: t = {t!r} must be a time >= 0 s")
+        push = ev.get("push")
+        if push is not None and (
+            not isinstance(push, list) or len(push) != 2 or not all(isinstance(x, int | float) for x in push)
+            or max(abs(x) for x in push) > PUSH_LIMIT_M
+        ):  # fmt: skip
+            raise ScenarioError(f"{where}: push = {push!r} must be [dx, dy] in metres, each within ±{PUSH_LIMIT_M} m")
+        wind = ev.get("wind_mean_mps")
+        if wind is not None and (not isinstance(wind, int | float) or not 0 <= wind <= 15):
+            raise ScenarioError(f"{where}: wind_mean_mps = {wind!r} must be in [0, 15] m/s")
+        camera = ev.get("camera")
+        if camera is not None and camera not in ("normal", "covered", "frozen"):
+            raise ScenarioError(f"{where}: camera = {camera!r} must be normal, covered or frozen")
+        events.append(ScenarioEvent(float(t), tuple(push) if push else None, wind, camera))
+    return sorted(events, key=lambda e: e.t_s)
+
+
+def wind_config(scene: Scene, mean_override_mps: float | None = None) -> WindConfig:
+    """The scene's wind defaults as the physics' WindConfig (optionally a different mean speed)."""
+    w = scene.wind
+    return WindConfig(
+        mean_speed_m_s=w.mean_speed_mps if mean_override_mps is None else mean_override_mps,
+        mean_direction_rad=w.direction_rad,
+        gust_accel_rms_m_s2=w.gust_rms_mps2,
+        turbulence_accel_rms_m_s2=w.turbulence_rms_mps2,
+        turbulence_correlation_s=w.correlation_time_s,
+    )
+
+
+def truth_message(truth: Truth, t0_wall_ns: int, exposure: bool = False) -> SimTruth:
+    q = truth.q_world_body
+    p, v, w = truth.position_world, truth.velocity_world, truth.omega_body
+    return SimTruth(
+        t_sample_ns=t0_wall_ns + round(truth.t_s * 1e9),
+        T_world_body=Pose(position=Vec3(*map(float, p)), orientation=Quat(*map(float, q))),
+        v_world=Vec3(*map(float, v)),
+        omega_body=Vec3(*map(float, w)),
+        sim_time_s=truth.t_s,
+        camera_exposure=exposure,
+    )
+
+
+class TumWriter:
+    """Ground truth at every physics step, TUM format (`t x y z qx qy qz qw`, t in bus-clock seconds)."""
+
+    def __init__(self, path: Path, t0_wall_ns: int) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._f: IO[str] = path.open("w", buffering=1 << 16)
+        self._f.write("# dronestab sim ground truth: timestamp[s] x y z[m] qx qy qz qw (world z up, body pose)\n")
+        self.t0_s = t0_wall_ns * 1e-9
+
+    def __call__(self, truth: Truth) -> None:
+        x, y, z = truth.position_world
+        w, qx, qy, qz = truth.q_world_body
+        self._f.write(f"{self.t0_s + truth.t_s:.6f} {x:.6f} {y:.6f} {z:.6f} {qx:.7f} {qy:.7f} {qz:.7f} {w:.7f}\n")
+
+    def close(self) -> None:
+        self._f.close()
+
+
+@dataclass(frozen=True)
+class SimOptions:
+    scene: str = "college-room"
+    address: str = "127.0.0.1"
+    seed: int = 0
+    wind_mean_mps: float | None = None
+    scenario: Path | None = None
+    truth_file: Path | None = None
+    video: bool = True
+
+
+class Simulator:
+    """Builds and runs one simulated drone. `bus` is optional (None: wire protocol only, no sim/truth)."""
+
+    def __init__(self, opts: SimOptions, bus: object | None = None) -> None:
+        self.opts = opts
+        self.scene = load_scene(opts.scene)
+        self.events = deque(load_scenario(opts.scenario) if opts.scenario else [])
+        cfg = SimConfig()
+        x0, y0, _ = self.scene.start_position_m
+        self.drone = SimDrone(cfg, wind_config(self.scene, opts.wind_mean_mps), opts.seed, position_xy=(x0, y0),
+                              yaw_rad=self.scene.start_yaw_rad)  # fmt: skip
+        renderer = Renderer(self.scene, FovCamera.ardrone2_front()) if opts.video else None
+        self._exposures: deque[Truth] = deque(maxlen=64)
+        self.model = SimModel(self.drone, renderer, noise_seed=opts.seed)
+        self.model.on_exposure = self._exposures.append
+        self.server = DroneWireServer(
+            self.model,
+            opts.address,
+            video=opts.video,
+            latency=NetworkConfig(video_latency_s=cfg.latency.video_latency_s),
+            seed=opts.seed,
+            drone_clock_start_s=self.drone.drone_time_s(),
+            default_config=self.drone.config_values(),
+            thread_prefix="sim",
+        )
+        self.bus = bus
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._tum: TumWriter | None = None
+        self.t0_wall_ns = 0
+
+    def start(self) -> None:
+        self.server.start()
+        self.t0_wall_ns = time.time_ns()
+        if self.opts.truth_file is not None:
+            self._tum = TumWriter(self.opts.truth_file, self.t0_wall_ns)
+            self.model.on_step = self._tum
+        if self.bus is not None:
+            from dronestab.bus import Bus
+
+            assert isinstance(self.bus, Bus)
+            self._truth_pub = self.bus.publisher("sim/truth", SimTruth)
+            self.bus.serve_ops("push", self._op_push)
+        self._thread = threading.Thread(target=self._truth_loop, name="sim-truth", daemon=True)
+        self._thread.start()
+        log.info("simulated AR.Drone 2 in %s on %s (seed %d)", self.scene.name, self.opts.address, self.opts.seed)
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        self.server.stop()
+        if self._tum is not None:
+            self._tum.close()
+
+    def push(self, dx: float, dy: float) -> None:
+        with self.server.locked() as t:
+            self.model.advance(t)
+            self.drone.push(dx, dy)
+
+    def _op_push(self, req: OpsRequest) -> OpsReply:
+        dx, dy = req.dx or 0.0, req.dy or 0.0
+        if max(abs(dx), abs(dy)) > PUSH_LIMIT_M:
+            return OpsReply(verb="push", ok=False, message=f"push ({dx}, {dy}) m exceeds ±{PUSH_LIMIT_M} m")
+        self.push(dx, dy)
+        return OpsReply(verb="push", ok=True, message=f"pushed the drone by ({dx:+.2f}, {dy:+.2f}) m")
+
+    def _fire_events(self, t: float) -> None:
+        while self.events and self.events[0].t_s <= t:
+            ev = self.events.popleft()
+            if ev.push_m is not None:
+                self.drone.push(*ev.push_m)
+            if ev.wind_mean_mps is not None:
+                self.drone.wind.set_mean_speed(ev.wind_mean_mps)
+            if ev.camera is not None:
+                self.model.camera_covered = ev.camera == "covered"
+                self.model.camera_frozen = ev.camera == "frozen"
+            log.info("scenario event at %.2f s: %s", ev.t_s, ev)
+
+    def _truth_loop(self) -> None:
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            with self.server.locked() as t:
+                self.model.advance(t)
+                self._fire_events(t)
+                truth = self.drone.truth()
+                exposures = list(self._exposures)
+                self._exposures.clear()
+            if self.bus is not None:
+                self._truth_pub.put(truth_message(truth, self.t0_wall_ns))
+                for ex in exposures:
+                    self._truth_pub.put(truth_message(ex, self.t0_wall_ns, exposure=True))
+            next_t += TRUTH_PERIOD_S
+            self._stop.wait(max(0.0, next_t - time.monotonic()))
+
+
+def run_sim(opts: SimOptions, bus: object | None, duration_s: float | None, stop: threading.Event) -> int:
+    sim = Simulator(opts, bus)
+    sim.start()
+    deadline = None if duration_s is None else time.monotonic() + duration_s
+    try:
+        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+            stop.wait(0.2)
+    finally:
+        sim.stop()
+    return 0
