@@ -1,7 +1,8 @@
 """`dronestab`: the one command line. Each subcommand is a thin wrapper over a service or a tool.
 
-Subcommands that exist today: link (+ link inspect), router, schemas export, bench link, demo. Services parse
-their own tunables from their config dataclass (units and ranges there); bus options are shared.
+Subcommands that exist today: link (+ link inspect), router, schemas export, bench link, demo, view, record
+(+ record --info FILE), replay. Services parse their own tunables from their config dataclass (units and ranges
+there); bus options are shared.
 """
 
 from __future__ import annotations
@@ -79,6 +80,24 @@ def cmd_link_inspect(args: argparse.Namespace) -> int:
     from services.link.inspect import inspect_file
 
     return inspect_file(args.file)
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from dronestab.bus import Bus
+    from services.sim.service import SERVICE_NAME, SimOptions, run_sim
+
+    opts = SimOptions(
+        scene=args.scene,
+        address=args.address,
+        seed=args.seed,
+        wind_mean_mps=args.wind,
+        scenario=args.scenario,
+        truth_file=args.truth_file,
+        video=not args.no_video,
+    )
+    stop = _stop_event()
+    with Bus.open(_bus_options(args), args.drone_id, SERVICE_NAME) as bus:  # type: ignore[arg-type]
+        return run_sim(opts, bus, args.duration, stop)
 
 
 def cmd_ctl(args: argparse.Namespace) -> int:
@@ -163,10 +182,53 @@ def cmd_bench(args: argparse.Namespace) -> int:
     raise SystemExit(f"unknown benchmark {args.what}")
 
 
+def cmd_view(args: argparse.Namespace) -> int:
+    from dronestab.bus import Bus
+    from services.viewer.bridge import SERVICE_NAME, Sinks, ViewerConfig, run_viewer
+
+    sinks = Sinks(save=args.save, serve=args.serve, serve_port=args.serve_port, spawn=args.spawn)
+    cfg = ViewerConfig(video=args.video)
+    stop = _stop_event()
+    with Bus.open(_bus_options(args), args.drone_id, SERVICE_NAME) as bus:  # type: ignore[arg-type]
+        return run_viewer(bus, sinks, cfg, duration_s=args.duration, stop=stop)
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from dronestab.demo import run_demo
 
-    return int(run_demo(out_dir=args.out, duration_s=args.duration))
+    scene = None if args.fake_drone else args.scene
+    return int(run_demo(args.out, args.duration, scene=scene, address=args.address, seed=args.seed, push_m=args.push))
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    if args.info:
+        from services.recorder.replay import info
+
+        return info(args.file, sys.stdout)
+    from services.recorder.record import RecorderConfig, run_record
+
+    cfg = RecorderConfig(
+        path=args.file,
+        drone_id=None if args.all_drones else args.drone_id,
+        only=tuple(args.only or ()),
+        duration_s=args.duration,
+    )
+    stop = _stop_event()
+    return run_record(cfg, _bus_options(args), stop, sys.stdout)  # type: ignore[arg-type]
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from services.recorder.replay import ReplayConfig, run_replay
+
+    cfg = ReplayConfig(
+        path=args.file,
+        speed=args.speed,
+        only=tuple(args.only or ()),
+        drone_id=args.drone_id,
+        wait_subscribers_s=args.wait_subscribers,
+    )
+    stop = _stop_event()
+    return run_replay(cfg, _bus_options(args), stop, sys.stdout)  # type: ignore[arg-type]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -197,6 +259,18 @@ def build_parser() -> argparse.ArgumentParser:
     insp = link_sub.add_parser("inspect", help="decode a navdata capture or PaVE stream file to JSON lines")
     insp.add_argument("file", type=Path)
     insp.set_defaults(func=cmd_link_inspect)
+
+    sim = sub.add_parser("sim", help="the simulated AR.Drone 2 (same wire protocol, on a loopback address)")
+    sim.add_argument("--scene", default="college-room", help="built-in scene name or a scene file (.toml)")
+    sim.add_argument("--address", default="127.0.0.1", help="loopback address to serve on (127.0.0.N for drone N)")
+    sim.add_argument("--seed", type=int, default=0, help="seed of every random process")
+    sim.add_argument("--wind", type=float, metavar="SPEED", help="[m/s] mean wind speed instead of the scene's")
+    sim.add_argument("--scenario", type=Path, metavar="FILE.toml", help="timed pushes, wind changes, camera faults")
+    sim.add_argument("--truth-file", type=Path, metavar="FILE.tum", help="ground truth at every physics step (TUM)")
+    sim.add_argument("--no-video", action="store_true", help="do not render or serve the front camera")
+    sim.add_argument("--duration", type=float, help="[s] stop after this long")
+    _add_bus_args(sim)
+    sim.set_defaults(func=cmd_sim)
 
     ctl_p = sub.add_parser("ctl", help="operator requests: takeoff, land, emergency, trim, goto, status, ...")
     ctl_p.add_argument(
@@ -242,10 +316,53 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--json", type=Path, help="where to write the JSON results")
     bench.set_defaults(func=cmd_bench)
 
-    demo = sub.add_parser("demo", help="the main job for now: link against the scripted fake drone on loopback")
+    demo = sub.add_parser("demo", help="the main job: sim + link processes, scripted take-off, hover, landing")
     demo.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
-    demo.add_argument("--duration", type=float, default=6.0, help="[s] hover time between take-off and landing")
+    demo.add_argument("--duration", type=float, default=8.0, help="[s] onboard hover between take-off and landing")
+    demo.add_argument("--scene", default="college-room", help="simulator scene (default college-room)")
+    demo.add_argument("--fake-drone", action="store_true", help="the scripted fake drone instead of the simulator")
+    demo.add_argument("--address", default="127.0.0.1", help="loopback address of the simulated drone")
+    demo.add_argument("--seed", type=int, default=0, help="simulator seed")
+    demo.add_argument("--push", type=float, default=0.0, metavar="DY", help="[m] push sideways during the hover")
     demo.set_defaults(func=cmd_demo)
+
+    view = sub.add_parser("view", help="the rerun viewer bridge: log the bus (video, map, poses, series) to rerun")
+    view.add_argument("--save", type=Path, metavar="FILE.rrd", help="write the recording to this file")
+    view.add_argument("--serve", action="store_true", help="serve gRPC on 127.0.0.1 for `rerun --connect`")
+    view.add_argument("--serve-port", type=int, default=9876, help="port for --serve (default 9876)")
+    view.add_argument("--spawn", action="store_true", help="start a rerun viewer window (needs a display)")
+    view.add_argument(
+        "--video",
+        choices=("stream", "jpeg", "grey", "off"),
+        default="stream",
+        help="stream: the H.264 as is (default, cheapest); jpeg/grey: decoded images; off",
+    )
+    view.add_argument("--duration", type=float, help="[s] stop after this long")
+    _add_bus_args(view)
+    view.set_defaults(func=cmd_view)
+    rec = sub.add_parser("record", help="record the bus to an MCAP file; --info FILE: what a recording holds")
+    rec.add_argument("file", type=Path, metavar="FILE.mcap")
+    rec.add_argument(
+        "--info", action="store_true", help="print channels, counts, duration, complete/truncated (no bus)"
+    )
+    rec.add_argument("--only", action="append", metavar="PATTERN", help="fnmatch on the topic, e.g. 'link/*'")
+    rec.add_argument("--duration", type=float, help="[s] stop after this long (default: until SIGINT/SIGTERM)")
+    rec.add_argument("--all-drones", action="store_true", help="record dronestab/** (overrides --drone-id)")
+    _add_bus_args(rec)
+    rec.set_defaults(func=cmd_record)
+
+    rep = sub.add_parser(
+        "replay", help="republish an MCAP recording with its original timing", conflict_handler="resolve"
+    )
+    rep.add_argument("file", type=Path, metavar="FILE.mcap")
+    rep.add_argument("--speed", type=float, default=1.0, help="time scale, 2 = twice as fast (default 1)")
+    rep.add_argument("--only", action="append", metavar="PATTERN", help="fnmatch on the topic, e.g. 'link/*'")
+    rep.add_argument(
+        "--wait-subscribers", type=float, default=2.0, help="[s] wait this long for a subscriber first (default 2)"
+    )
+    _add_bus_args(rep)
+    rep.add_argument("--drone-id", help="republish under this drone id (default: the recorded keys)")
+    rep.set_defaults(func=cmd_replay)
     return p
 
 
