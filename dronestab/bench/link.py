@@ -32,15 +32,11 @@ import argparse
 import contextlib
 import dataclasses
 import datetime
-import importlib.metadata
 import json
 import multiprocessing
-import os
-import platform
 import random
 import socket
 import struct
-import subprocess
 import sys
 import threading
 import time
@@ -51,8 +47,9 @@ from pathlib import Path
 from typing import Any, Final
 
 import msgspec
-import numpy as np
 
+from dronestab.bench.common import git_info, machine_info
+from dronestab.bench.common import stats as _stats
 from dronestab.bus import Bus, BusOptions, TypedPublisher, open_router
 from schemas import codec, topics
 from schemas.base import Message, now_ns
@@ -115,15 +112,6 @@ QUICK: Final = BenchCounts(
 
 
 # --- statistics and timing -------------------------------------------------------------------------------------
-
-
-def _stats(values: Sequence[float]) -> dict[str, float]:
-    """median, p90, p99, min, max and n of a sample (linear-interpolated percentiles)."""
-    if not values:
-        raise BenchError("no samples")
-    arr = np.asarray(values, dtype=float)
-    median, p90, p99 = (float(v) for v in np.percentile(arr, [50, 90, 99]))
-    return {"median": median, "p90": p90, "p99": p99, "min": float(arr.min()), "max": float(arr.max()), "n": len(arr)}
 
 
 def _calls_per_batch(fn: Callable[[], object], batch_s: float) -> int:
@@ -561,50 +549,6 @@ def bench_zenoh(counts: BenchCounts) -> dict[str, Any]:
 # --- machine, table, entry point -------------------------------------------------------------------------------
 
 
-def _cpu_model() -> str:
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    return platform.processor() or "unknown"
-
-
-def _git() -> dict[str, Any]:
-    def git(*args: str) -> str | None:
-        try:
-            done = subprocess.run(
-                ["git", "-C", str(REPO_ROOT), *args], capture_output=True, text=True, timeout=5, check=True
-            )
-        except (OSError, subprocess.SubprocessError):
-            return None
-        return done.stdout.strip()
-
-    status = git("status", "--porcelain")
-    return {"commit": git("rev-parse", "HEAD"), "dirty": None if status is None else bool(status)}
-
-
-def machine_info() -> dict[str, Any]:
-    packages: dict[str, str | None] = {}
-    for name in ("dronestab", "eclipse-zenoh", "msgspec", "av", "numpy"):
-        try:
-            packages[name] = importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
-            packages[name] = None
-    import av  # already imported by video_decode
-
-    return {
-        "cpu_count": os.cpu_count(),
-        "cpu_affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
-        "cpu_model": _cpu_model(),
-        "loadavg_before": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "python_implementation": platform.python_implementation(),
-        "ffmpeg": getattr(av, "ffmpeg_version_info", None),
-        "packages": packages,
-    }
-
-
 def _table(r: dict[str, Any]) -> str:
     m = r["machine"]
     p = m["packages"]
@@ -684,7 +628,7 @@ def run(out_json: Path | None, quick: bool = False, counts: BenchCounts | None =
         "quick": quick,
         "counts": dataclasses.asdict(counts),
         "machine": machine_info(),
-        "git": _git(),
+        "git": git_info(),
     }
     result["navdata_parse"] = bench_navdata(counts)
     result["pave"], result["h264_decode"] = bench_pave(counts)
