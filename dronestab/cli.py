@@ -94,6 +94,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
         scenario=args.scenario,
         truth_file=args.truth_file,
         video=not args.no_video,
+        network_jitter_s=args.jitter_ms / 1000.0,
+        navdata_loss=args.navdata_loss,
+        at_loss=args.at_loss,
     )
     stop = _stop_event()
     with Bus.open(_bus_options(args), args.drone_id, SERVICE_NAME) as bus:  # type: ignore[arg-type]
@@ -268,6 +271,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--scenario", type=Path, metavar="FILE.toml", help="timed pushes, wind changes, camera faults")
     sim.add_argument("--truth-file", type=Path, metavar="FILE.tum", help="ground truth at every physics step (TUM)")
     sim.add_argument("--no-video", action="store_true", help="do not render or serve the front camera")
+    sim.add_argument("--jitter-ms", type=float, default=0.0, help="[ms] extra random network delay, mean (0-500)")
+    sim.add_argument("--navdata-loss", type=float, default=0.0, help="fraction of navdata packets lost (0-1)")
+    sim.add_argument("--at-loss", type=float, default=0.0, help="fraction of AT datagrams lost (0-1)")
     sim.add_argument("--duration", type=float, help="[s] stop after this long")
     _add_bus_args(sim)
     sim.set_defaults(func=cmd_sim)

@@ -133,6 +133,11 @@ class SimOptions:
     scenario: Path | None = None
     truth_file: Path | None = None
     video: bool = True
+    # The 60 ms WiFi latencies live in SimDrone (deterministic, in sim time); on top, the wire server may add
+    # random jitter (uniform in [0, 2 x jitter], mean = jitter) and loss for navdata and AT datagrams.
+    network_jitter_s: float = 0.0  # [s] 0-0.5
+    navdata_loss: float = 0.0  # [-] 0-1 fraction of navdata packets lost
+    at_loss: float = 0.0  # [-] 0-1 fraction of AT datagrams lost
 
 
 class Simulator:
@@ -154,7 +159,15 @@ class Simulator:
             self.model,
             opts.address,
             video=opts.video,
-            latency=NetworkConfig(video_latency_s=cfg.latency.video_latency_s),
+            latency=NetworkConfig(
+                video_latency_s=cfg.latency.video_latency_s,
+                navdata_latency_s=opts.network_jitter_s,
+                navdata_jitter_s=opts.network_jitter_s,
+                navdata_loss=opts.navdata_loss,
+                at_latency_s=opts.network_jitter_s,
+                at_jitter_s=opts.network_jitter_s,
+                at_loss=opts.at_loss,
+            ),
             seed=opts.seed,
             drone_clock_start_s=self.drone.drone_time_s(),
             default_config=self.drone.config_values(),
