@@ -97,6 +97,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         network_jitter_s=args.jitter_ms / 1000.0,
         navdata_loss=args.navdata_loss,
         at_loss=args.at_loss,
+        oracle_vision=args.oracle_vision,
     )
     stop = _stop_event()
     with Bus.open(_bus_options(args), args.drone_id, SERVICE_NAME) as bus:  # type: ignore[arg-type]
@@ -274,6 +275,11 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--jitter-ms", type=float, default=0.0, help="[ms] extra random network delay, mean (0-500)")
     sim.add_argument("--navdata-loss", type=float, default=0.0, help="fraction of navdata packets lost (0-1)")
     sim.add_argument("--at-loss", type=float, default=0.0, help="fraction of AT datagrams lost (0-1)")
+    sim.add_argument(
+        "--oracle-vision",
+        action="store_true",
+        help="publish a stand-in vision/pose from ground truth, degraded (source: oracle)",
+    )
     sim.add_argument("--duration", type=float, help="[s] stop after this long")
     _add_bus_args(sim)
     sim.set_defaults(func=cmd_sim)

@@ -52,7 +52,8 @@ class SimModel:
         self.camera_covered = False  # scenario hook: black frames (lens covered)
         self.camera_frozen = False  # scenario hook: the last image again (frozen video)
         self._last_image: Image = self._blank
-        self.on_exposure: Callable[[Truth], None] | None = None  # ground truth at each exposure (mid-exposure)
+        # Called at each camera exposure with (truth at its end, T_world_cam at mid-exposure, mid-exposure time [s]).
+        self.on_exposure: Callable[[Truth, npt.NDArray[np.float64], float], None] | None = None
 
     # --- time --------------------------------------------------------------------------------------------------
     def advance(self, t: float) -> None:
@@ -181,9 +182,9 @@ class SimModel:
             frozen = self._last_image
             return lambda: frozen
         drone = self.drone
-        if self.on_exposure is not None:
-            self.on_exposure(drone.truth())
         mid = drone.camera_pose(-EXPOSURE_S / 2)
+        if self.on_exposure is not None:
+            self.on_exposure(drone.truth(), mid, drone.t - EXPOSURE_S / 2)
         start = drone.camera_pose(-EXPOSURE_S)
         end = drone.camera_pose(0.0)
         renderer = self.renderer

@@ -18,12 +18,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
 
+import numpy as np
+import numpy.typing as npt
+
 from schemas.geometry import Pose, Quat, Vec3
 from schemas.ops import OpsReply, OpsRequest
 from schemas.sim_truth import SimTruth
+from schemas.vision_pose import VisionPose
 from services.sim.config import SimConfig, WindConfig
 from services.sim.drone import SimDrone, Truth
-from services.sim.model import SimModel
+from services.sim.model import EXPOSURE_S, SimModel
+from services.sim.oracle import OracleVision
 from services.sim.renderer import Renderer
 from services.sim.scene import Scene, load_scene
 from services.sim.wire import DroneWireServer, NetworkConfig
@@ -34,6 +39,7 @@ log = logging.getLogger(__name__)
 SERVICE_NAME = "sim"
 TRUTH_PERIOD_S = 0.01  # [s] sim/truth at 100 Hz (plus one message per camera exposure)
 PUSH_LIMIT_M = 2.0  # [m] largest push a request may ask for
+FRAME_PERIOD_S = 1.0 / 30.0  # [s] camera exposures when there is no video stream (oracle pose only)
 
 
 class ScenarioError(ValueError):
@@ -138,6 +144,7 @@ class SimOptions:
     network_jitter_s: float = 0.0  # [s] 0-0.5
     navdata_loss: float = 0.0  # [-] 0-1 fraction of navdata packets lost
     at_loss: float = 0.0  # [-] 0-1 fraction of AT datagrams lost
+    oracle_vision: bool = False  # publish a stand-in vision/pose from ground truth (source "oracle")
 
 
 class Simulator:
@@ -152,9 +159,12 @@ class Simulator:
         self.drone = SimDrone(cfg, wind_config(self.scene, opts.wind_mean_mps), opts.seed, position_xy=(x0, y0),
                               yaw_rad=self.scene.start_yaw_rad)  # fmt: skip
         renderer = Renderer(self.scene, FovCamera.ardrone2_front()) if opts.video else None
-        self._exposures: deque[Truth] = deque(maxlen=64)
+        self._exposures: deque[tuple[Truth, npt.NDArray[np.float64], float]] = deque(maxlen=64)
         self.model = SimModel(self.drone, renderer, noise_seed=opts.seed)
-        self.model.on_exposure = self._exposures.append
+        self.model.on_exposure = lambda truth, T_cam, t_mid: self._exposures.append((truth, T_cam, t_mid))
+        self.oracle = OracleVision(self.scene, seed=opts.seed) if opts.oracle_vision else None
+        self._frames = 0
+        self._next_exposure_s = 0.0
         self.server = DroneWireServer(
             self.model,
             opts.address,
@@ -190,6 +200,7 @@ class Simulator:
 
             assert isinstance(self.bus, Bus)
             self._truth_pub = self.bus.publisher("sim/truth", SimTruth)
+            self._pose_pub = self.bus.publisher("vision/pose", VisionPose)
             self.bus.serve_ops("push", self._op_push)
         self._thread = threading.Thread(target=self._truth_loop, name="sim-truth", daemon=True)
         self._thread.start()
@@ -234,12 +245,25 @@ class Simulator:
                 self.model.advance(t)
                 self._fire_events(t)
                 truth = self.drone.truth()
+                if not self.opts.video and t >= self._next_exposure_s:
+                    # No camera stream: still expose at 30 Hz for the oracle pose.
+                    self._next_exposure_s = max(self._next_exposure_s + FRAME_PERIOD_S, t)
+                    mid = EXPOSURE_S / 2
+                    self._exposures.append((truth, self.drone.camera_pose(-mid), self.drone.t - mid))
                 exposures = list(self._exposures)
                 self._exposures.clear()
+                poses = []
+                if self.oracle is not None:
+                    for _, T_cam, t_mid in exposures:
+                        self._frames += 1
+                        self.oracle.on_exposure(T_cam, t_mid, self.t0_wall_ns + round(t_mid * 1e9), self._frames)
+                    poses = self.oracle.due(t)
             if self.bus is not None:
                 self._truth_pub.put(truth_message(truth, self.t0_wall_ns))
-                for ex in exposures:
+                for ex, _, _ in exposures:
                     self._truth_pub.put(truth_message(ex, self.t0_wall_ns, exposure=True))
+                for pose in poses:
+                    self._pose_pub.put(pose)
             next_t += TRUTH_PERIOD_S
             self._stop.wait(max(0.0, next_t - time.monotonic()))
 
