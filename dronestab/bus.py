@@ -43,6 +43,8 @@ log = logging.getLogger(__name__)
 M = TypeVar("M", bound=Message)
 
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
+REQUEST_RETRY_S = 0.05  # [s] pause before asking again when no queryable answered
+OPEN_TRY_MS = 500  # [ms] one attempt to reach the router when opening a client session
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream)/.+$")
 
 
@@ -197,11 +199,28 @@ class Bus:
         self._ops_pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix=f"{service}-ops")
 
     @classmethod
-    def open(cls, opts: BusOptions, drone_id: str, service: str) -> Bus:
-        try:
-            session = zenoh.open(make_config(opts))
-        except Exception as exc:  # zenoh raises its own ZError
-            raise BusError(f"cannot open the Zenoh session ({opts}): {exc}") from exc
+    def open(cls, opts: BusOptions, drone_id: str, service: str, wait_s: float | None = None) -> Bus:
+        """Open a session. A client needs its router: retry until `wait_s` runs out (None: wait for ever,
+        as services do, saying so every few seconds), then raise BusError with what to start."""
+        conf = make_config(opts)
+        if opts.mode == "client":
+            conf.insert_json5("connect/timeout_ms", json.dumps({"router": -1, "peer": -1, "client": OPEN_TRY_MS}))
+        deadline = None if wait_s is None else time.monotonic() + wait_s
+        next_note = time.monotonic() + 3.0
+        while True:
+            try:
+                session = zenoh.open(conf)
+                break
+            except Exception as exc:  # zenoh raises its own ZError
+                where = ", ".join(opts.connect) or "(no endpoint)"
+                if opts.mode != "client" or (deadline is not None and time.monotonic() >= deadline):
+                    raise BusError(
+                        f"no Zenoh router reachable at {where} ({exc}); start `dronestab router` or `dronestab up`, "
+                        "or pass --connect"
+                    ) from exc
+                if time.monotonic() >= next_note:
+                    log.warning("%s: waiting for the bus router at %s", service, where)
+                    next_note = time.monotonic() + 10.0
         return cls(session, drone_id, service)
 
     def key(self, topic: str) -> str:
@@ -295,15 +314,22 @@ class Bus:
             req = OpsRequest(verb=verb, timeout_s=service_wait)  # type: ignore[arg-type]
         timeout = timeout_s if timeout_s is not None else req.timeout_s + 1.0
         req = msgspec.structs.replace(req, t_pub_ns=now_ns(), t_sample_ns=now_ns())
-        replies = self.session.get(topics.ops_key(self.drone_id, verb), payload=codec.encode(req), timeout=timeout)
-        for reply in replies:
-            if reply.ok is not None:
-                try:
-                    return codec.decode(reply.ok.payload.to_bytes(), OpsReply)
-                except codec.SchemaError as exc:
-                    return OpsReply(verb=req.verb, ok=False, message=f"undecodable reply: {exc}")
-            if reply.err is not None:
-                return OpsReply(verb=req.verb, ok=False, message=f"error reply: {reply.err.payload.to_string()}")
+        deadline = time.monotonic() + timeout
+        key = topics.ops_key(self.drone_id, verb)
+        while True:
+            left = deadline - time.monotonic()
+            for reply in self.session.get(key, payload=codec.encode(req), timeout=max(left, 0.01)):
+                if reply.ok is not None:
+                    try:
+                        return codec.decode(reply.ok.payload.to_bytes(), OpsReply)
+                    except codec.SchemaError as exc:
+                        return OpsReply(verb=req.verb, ok=False, message=f"undecodable reply: {exc}")
+                if reply.err is not None:
+                    return OpsReply(verb=req.verb, ok=False, message=f"error reply: {reply.err.payload.to_string()}")
+            # No queryable matched (yet): a service that just came up may still be declaring it. Ask again.
+            if deadline - time.monotonic() < REQUEST_RETRY_S:
+                break
+            time.sleep(REQUEST_RETRY_S)
         return OpsReply(
             verb=req.verb,
             ok=False,

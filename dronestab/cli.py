@@ -119,7 +119,7 @@ def cmd_ctl(args: argparse.Namespace) -> int:
         except ValueError as exc:
             print(f"dronestab ctl {args.verb}: {exc}", file=sys.stderr)
             return 2
-    with Bus.open(_bus_options(args), args.drone_id, f"ctl-{os.getpid()}") as bus:  # type: ignore[arg-type]
+    with Bus.open(_bus_options(args), args.drone_id, f"ctl-{os.getpid()}", wait_s=3.0) as bus:  # type: ignore[arg-type]
         if args.verb == "status":
             return ctl.status(bus, sys.stdout)
         return ctl.send(bus, args.verb, values, args.timeout, sys.stdout)
