@@ -1,8 +1,7 @@
 """`dronestab`: the one command line. Each subcommand is a thin wrapper over a service or a tool.
 
-Subcommands that exist today: link (+ link inspect), router, schemas export, bench link, demo, view, record
-(+ record --info FILE), replay. Services parse their own tunables from their config dataclass (units and ranges
-there); bus options are shared.
+`dronestab --help` lists them. Services parse their own tunables from their config dataclass (units and ranges
+there); the bus options (--connect, --listen, --mode, --config, --drone-id) are shared.
 """
 
 from __future__ import annotations
@@ -104,6 +103,31 @@ def cmd_sim(args: argparse.Namespace) -> int:
         return run_sim(opts, bus, args.duration, stop)
 
 
+def cmd_control(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from dronestab.bus import Bus
+    from services.control.config import ControlConfig, SafetyConfig
+    from services.control.service import SERVICE_NAME, run_control
+
+    safety = SafetyConfig(
+        require_map=not args.no_require_map,
+        geofence_radius_m=args.geofence_radius,
+        geofence_altitude_m=args.geofence_altitude,
+    )
+    cfg = dataclasses.replace(ControlConfig(), rate_hz=args.rate_hz, safety=safety)
+    stop = _stop_event()
+    with Bus.open(_bus_options(args), args.drone_id, SERVICE_NAME) as bus:  # type: ignore[arg-type]
+        return run_control(cfg, bus, duration_s=args.duration, stop=stop)
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    from services.control.config import ControlConfig
+    from services.control.tune import run_tune
+
+    return run_tune(ControlConfig(), sys.stdout, delay_s=args.delay, order=args.pade, png=args.png, json_path=args.json)
+
+
 def cmd_ctl(args: argparse.Namespace) -> int:
     from dronestab.bus import Bus
     from services.ops import ctl
@@ -176,13 +200,17 @@ def cmd_schemas_export(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    argv = ["--quick"] if args.quick else []
+    if args.json:
+        argv += ["--json", str(args.json)]
     if args.what == "link":
         from dronestab.bench import link as link
 
-        argv = ["--quick"] if args.quick else []
-        if args.json:
-            argv += ["--json", str(args.json)]
         return int(link.main(argv))
+    if args.what == "sim":
+        from dronestab.bench import sim as sim_bench
+
+        return int(sim_bench.main(argv))
     raise SystemExit(f"unknown benchmark {args.what}")
 
 
@@ -284,6 +312,24 @@ def build_parser() -> argparse.ArgumentParser:
     _add_bus_args(sim)
     sim.set_defaults(func=cmd_sim)
 
+    control = sub.add_parser("control", help="the control service: hold, goto, map-initialisation manoeuvre (PID)")
+    control.add_argument("--rate-hz", type=float, default=30.0, help="[Hz] control rate, 5-100 (default 30)")
+    control.add_argument(
+        "--no-require-map", action="store_true", help="allow hold/goto on navdata alone (before ops/init)"
+    )
+    control.add_argument("--geofence-radius", type=float, default=3.0, help="[m] from the world origin (default 3)")
+    control.add_argument("--geofence-altitude", type=float, default=2.5, help="[m] above the floor (default 2.5)")
+    control.add_argument("--duration", type=float, help="[s] stop after this long")
+    _add_bus_args(control)
+    control.set_defaults(func=cmd_control)
+
+    tune = sub.add_parser("tune", help="control loop analysis (python-control): margins, step response, plot")
+    tune.add_argument("--png", type=Path, metavar="OUT.png", help="write the Bode + step plot here")
+    tune.add_argument("--json", type=Path, metavar="OUT.json", help="write the numbers here")
+    tune.add_argument("--delay", type=float, help="[s] measurement-to-actuation delay without prediction (default 0.2)")
+    tune.add_argument("--pade", type=int, default=5, help="Pade order of the delay, 3-8 (default 5)")
+    tune.set_defaults(func=cmd_tune)
+
     ctl_p = sub.add_parser("ctl", help="operator requests: takeoff, land, emergency, trim, goto, status, ...")
     ctl_p.add_argument(
         "verb",
@@ -323,7 +369,7 @@ def build_parser() -> argparse.ArgumentParser:
     exp.set_defaults(func=cmd_schemas_export)
 
     bench = sub.add_parser("bench", help="benchmarks (print a table, write JSON)")
-    bench.add_argument("what", choices=("link",))
+    bench.add_argument("what", choices=("link", "sim"))
     bench.add_argument("--quick", action="store_true", help="fewer repetitions")
     bench.add_argument("--json", type=Path, help="where to write the JSON results")
     bench.set_defaults(func=cmd_bench)

@@ -389,7 +389,7 @@ def _drop_nal_types(access_unit: bytes, drop: frozenset[int]) -> bytes:
     return bytes(out)
 
 
-class _H264Encoder:
+class H264Encoder:
     """libx264 through PyAV, configured like the drone's stream: Baseline, level 3.0, no B frames, an IDR every
     VIDEO_GOP_FRAMES with SPS + PPS in front, one slice per frame, zero latency (one packet out per frame in),
     VBV-capped rate (the drone's encoder is rate-controlled; the real capture has ~10 kB IDR, ~3.5 kB P frames).
@@ -1227,7 +1227,7 @@ class DroneWireServer:
     def _video_loop(self) -> None:
         listener = self._video_listener
         assert listener is not None
-        encoder = _H264Encoder(self.video_fps, self.video_bit_rate)
+        encoder = H264Encoder(self.video_fps, self.video_bit_rate)
         period = 1.0 / self.video_fps
         delay = self.latency.video_latency_s
         client: socket.socket | None = None
