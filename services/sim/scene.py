@@ -34,6 +34,7 @@ from __future__ import annotations
 import difflib
 import math
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -490,3 +491,33 @@ def _texture(ctx: _Ctx, raw: Any, where: str, base_dir: Path) -> TextureSpec:
         contrast=ctx.number(tbl, "contrast", where, 1.0, 0.0, 10.0),
         brightness=ctx.number(tbl, "brightness", where, 0.0, -255.0, 255.0),
     )
+
+
+# --- what the drone's downward sensors see -------------------------------------------------------------------------
+
+UNTEXTURED = frozenset({"plain"})  # textures the bottom camera cannot track (optical-flow dropouts)
+
+
+def floor_functions(scene: Scene) -> tuple[Callable[[float, float], float], Callable[[float, float], float]]:
+    """(height, texture quality) of what lies under (x, y) [m, world]: the highest up-facing horizontal face (floor,
+    box tops, tables) — so the simulated ultrasound steps when the drone flies over a box — and 1.0 for a
+    textured surface, 0.1 for an untextured one (the bottom camera then loses the speed)."""
+    ups = []
+    for f in scene.faces:
+        n = f.normal
+        if n[2] > 0.99:  # facing up
+            o, u, v = (np.asarray(a, dtype=np.float64) for a in (f.origin_m, f.u_axis, f.v_axis))
+            quality = 0.1 if f.texture.name in UNTEXTURED else 1.0
+            ups.append((o, u, v, f.size_m, quality))
+
+    def under(x: float, y: float) -> tuple[float, float]:
+        best_h, best_q = 0.0, 1.0
+        p = np.array([x, y, 0.0])
+        for o, u, v, (w, h), q in ups:
+            rel = p - o
+            s, t = rel[0] * u[0] + rel[1] * u[1], rel[0] * v[0] + rel[1] * v[1]
+            if 0.0 <= s <= w and 0.0 <= t <= h and o[2] >= best_h - 1e-9:
+                best_h, best_q = float(o[2]), q
+        return best_h, best_q
+
+    return (lambda x, y: under(x, y)[0]), (lambda x, y: under(x, y)[1])

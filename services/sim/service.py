@@ -30,7 +30,7 @@ from services.sim.drone import SimDrone, Truth
 from services.sim.model import EXPOSURE_S, SimModel
 from services.sim.oracle import OracleVision
 from services.sim.renderer import Renderer
-from services.sim.scene import Scene, load_scene
+from services.sim.scene import Scene, floor_functions, load_scene
 from services.sim.wire import DroneWireServer, NetworkConfig
 from services.vision.camera import FovCamera
 
@@ -156,8 +156,9 @@ class Simulator:
         self.events = deque(load_scenario(opts.scenario) if opts.scenario else [])
         cfg = SimConfig()
         x0, y0, _ = self.scene.start_position_m
-        self.drone = SimDrone(cfg, wind_config(self.scene, opts.wind_mean_mps), opts.seed, position_xy=(x0, y0),
-                              yaw_rad=self.scene.start_yaw_rad)  # fmt: skip
+        floor, floor_texture = floor_functions(self.scene)
+        self.drone = SimDrone(cfg, wind_config(self.scene, opts.wind_mean_mps), opts.seed, floor, floor_texture,
+                              position_xy=(x0, y0), yaw_rad=self.scene.start_yaw_rad)  # fmt: skip
         renderer = Renderer(self.scene, FovCamera.ardrone2_front()) if opts.video else None
         self._exposures: deque[tuple[Truth, npt.NDArray[np.float64], float]] = deque(maxlen=64)
         self.model = SimModel(self.drone, renderer, noise_seed=opts.seed)

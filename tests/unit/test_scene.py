@@ -165,3 +165,17 @@ def test_register_texture():
     finally:
         textures._REGISTRY.pop("test-stripes")
         textures.get_texture.cache_clear()
+
+
+def test_floor_functions_see_box_tops_and_untextured_floors():
+    from services.sim.scene import floor_functions
+
+    data = {
+        "floor": {"size_m": [10.0, 10.0], "center_m": [0.0, 0.0], "texture": {"name": "plain"}},
+        "box": [{"name": "table", "center_m": [2.0, 0.0, 0.4], "size_m": [1.0, 1.0, 0.8],
+                 "texture": {"name": "noise", "repeat_m": 0.5}}],
+    }  # fmt: skip
+    height, quality = floor_functions(parse_scene(data))
+    assert height(0.0, 0.0) == 0.0 and quality(0.0, 0.0) == 0.1  # plain floor: optical flow drops out
+    assert abs(height(2.0, 0.0) - 0.8) < 1e-9 and quality(2.0, 0.0) == 1.0  # over the table top
+    assert height(2.6, 0.0) == 0.0
