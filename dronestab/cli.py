@@ -179,6 +179,18 @@ def cmd_up(args: argparse.Namespace) -> int:
     return sup.run(duration_s=args.duration)
 
 
+def cmd_teleop(args: argparse.Namespace) -> int:
+    from dronestab.bus import Bus
+    from services.ops.teleop import TeleopConfig, run_in_terminal
+
+    if not sys.stdin.isatty():
+        print("dronestab teleop: needs an interactive terminal", file=sys.stderr)
+        return 2
+    cfg = TeleopConfig(tilt_fraction=args.tilt)
+    with Bus.open(_bus_options(args), args.drone_id, "teleop", wait_s=5.0) as bus:  # type: ignore[arg-type]
+        return run_in_terminal(bus, cfg)
+
+
 def cmd_router(args: argparse.Namespace) -> int:
     from dronestab.bus import open_router
 
@@ -355,6 +367,11 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--connect", action="append", metavar="ENDPOINT", help="endpoint the services connect to")
     up.add_argument("--run-dir", type=Path, help="where run.log goes (default out/runs/<time>)")
     up.set_defaults(func=cmd_up)
+
+    tele = sub.add_parser("teleop", help="fly with the keyboard (30 Hz commands, hover when no key is held)")
+    tele.add_argument("--tilt", type=float, default=0.3, help="tilt command while a key is held, fraction (0-1)")
+    _add_bus_args(tele)
+    tele.set_defaults(func=cmd_teleop)
 
     router = sub.add_parser("router", help="a Zenoh router (hub of the bus; every service connects to it)")
     router.add_argument(
