@@ -118,14 +118,16 @@ def cmd_control(args: argparse.Namespace) -> int:
     cfg = dataclasses.replace(ControlConfig(), rate_hz=args.rate_hz, safety=safety)
     stop = _stop_event()
     with Bus.open(_bus_options(args), args.drone_id, SERVICE_NAME) as bus:  # type: ignore[arg-type]
-        return run_control(cfg, bus, duration_s=args.duration, stop=stop)
+        return int(run_control(cfg, bus, duration_s=args.duration, stop=stop))
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
     from services.control.config import ControlConfig
     from services.control.tune import run_tune
 
-    return run_tune(ControlConfig(), sys.stdout, delay_s=args.delay, order=args.pade, png=args.png, json_path=args.json)
+    return int(
+        run_tune(ControlConfig(), sys.stdout, delay_s=args.delay, order=args.pade, png=args.png, json_path=args.json)
+    )
 
 
 def cmd_ctl(args: argparse.Namespace) -> int:
