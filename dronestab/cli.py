@@ -167,9 +167,9 @@ def cmd_up(args: argparse.Namespace) -> int:
         address = args.drone
     specs.append(ServiceSpec("link", dronestab_argv("link", "--drone", address)))
     if args.record:
-        specs.append(ServiceSpec("view", dronestab_argv("view", "--save", str(args.record))))
+        specs.append(ServiceSpec("viewer", dronestab_argv("view", "--save", str(args.record))))
     if args.mcap:
-        specs.append(ServiceSpec("record", dronestab_argv("record", str(args.mcap))))
+        specs.append(ServiceSpec("recorder", dronestab_argv("record", str(args.mcap))))
     run_dir = args.run_dir or Path("out/runs") / time.strftime("%Y%m%d-%H%M%S")
     sup = Supervisor(specs, router_listen=listen, connect=connect, drone_id=args.drone_id, run_dir=run_dir)
 
