@@ -86,6 +86,18 @@ class ArdroneState(IntFlag):
     EMERGENCY = 1 << 31  # emergency landing
 
 
+RUNNING_STATE: Final = (
+    ArdroneState.ALTITUDE
+    | ArdroneState.PIC_VERSION
+    | ArdroneState.ATCODEC_THREAD_ON
+    | ArdroneState.NAVDATA_THREAD_ON
+    | ArdroneState.VIDEO_THREAD_ON
+    | ArdroneState.ACQ_THREAD_ON
+)
+"""The bits a running AR.Drone 2 always reports. With NAVDATA_DEMO | NAVDATA_BOOTSTRAP | COM_WATCHDOG this is the
+real bootstrap word 0x4F800C10; full mode, landed, with COMMAND_ACK | CAMERA | COM_WATCHDOG the real 0x4F8000D0."""
+
+
 class CtrlStateMajor(IntEnum):
     """Major control state: `Demo.ctrl_state >> 16`."""
 

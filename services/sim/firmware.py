@@ -37,7 +37,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Final, Protocol
 
-from services.link.navdata import ArdroneState, CtrlStateMajor
+from services.link.navdata import RUNNING_STATE, ArdroneState, CtrlStateMajor
 from services.sim.config import GRAVITY_M_S2, FirmwareConfig
 from services.sim.dynamics import MOTORS_OFF, Setpoint
 
@@ -54,16 +54,7 @@ REF_EMERGENCY_BIT: Final = 1 << 8  # same as services.link.at.REF_SELECT_EMERGEN
 REF_START_BIT: Final = 1 << 9  # same as services.link.at.REF_START_TAKEOFF
 PCMD_PROGRESSIVE: Final = 1  # flag bit 0 (services.link.at.PcmdFlag.PROGRESSIVE)
 
-BASE_STATE: Final = (
-    ArdroneState.ALTITUDE
-    | ArdroneState.PIC_VERSION
-    | ArdroneState.ATCODEC_THREAD_ON
-    | ArdroneState.NAVDATA_THREAD_ON
-    | ArdroneState.VIDEO_THREAD_ON
-    | ArdroneState.ACQ_THREAD_ON
-)
-"""Bits a running drone always reports (the real landed word 0x4F8000D0 minus the wire server's COMMAND_ACK and
-CAMERA bits and the COM_WATCHDOG bit)."""
+BASE_STATE: Final = RUNNING_STATE  # the always-on bits (services.link.navdata)
 
 # Plain ints of the bits (IntFlag arithmetic is slow in the per-step loop).
 _BASE: Final = int(BASE_STATE)

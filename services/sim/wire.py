@@ -94,16 +94,7 @@ DEFAULT_NAVDATA_OPTIONS: Final = (1 << OptionTag.DEMO) | (1 << OptionTag.VISION_
 """general:navdata_options of a fresh drone (0x10001): demo packets are 16 + 148 + 328 + 8 = 500 bytes."""
 FULL_MODE_TAGS: Final = tuple(range(OptionTag.DEMO, OptionTag.ZIMMU_3000 + 1))  # every tag 0..27: 1916 bytes
 VISION_DEFINED: Final = 1  # header vision_defined after bootstrap (the real full-mode capture has 1)
-BASE_STATE: Final = (
-    ArdroneState.ALTITUDE
-    | ArdroneState.PIC_VERSION
-    | ArdroneState.ATCODEC_THREAD_ON
-    | ArdroneState.NAVDATA_THREAD_ON
-    | ArdroneState.VIDEO_THREAD_ON
-    | ArdroneState.ACQ_THREAD_ON
-)
-"""Bits the server always sets. With NAVDATA_DEMO | NAVDATA_BOOTSTRAP | COM_WATCHDOG this is the real bootstrap
-word 0x4F800C10; full mode, landed, with COMMAND_ACK | CAMERA | COM_WATCHDOG it is the real 0x4F8000D0."""
+BASE_STATE: Final = navdata.RUNNING_STATE  # the bits the server always sets
 SERVER_STATE_BITS: Final = (
     ArdroneState.NAVDATA_BOOTSTRAP
     | ArdroneState.NAVDATA_DEMO
