@@ -36,13 +36,7 @@ def test_up_restarts_a_killed_link_and_lands_before_stopping(tmp_path) -> None:
     threading.Thread(target=lambda: output.extend(line.decode() for line in sup.stdout), daemon=True).start()
     bus = None
     try:
-        deadline = time.monotonic() + 30
-        while bus is None and time.monotonic() < deadline:  # the router lives in the supervisor process
-            try:
-                bus = Bus.open(BusOptions(connect=(endpoint,)), "ardrone", "tester")
-            except Exception:
-                time.sleep(0.1)
-        assert bus is not None
+        bus = Bus.open(BusOptions(connect=(endpoint,)), "ardrone", "tester", wait_s=30.0)  # router: in `up`
         assert bus.wait_alive("link", 30), "".join(output)
         nav = bus.subscribe_latest("link/navdata", Navdata)
         wait_until(lambda: (m := nav.get()) is not None and m.ctrl_state_name == "LANDED", 20, "landed navdata")

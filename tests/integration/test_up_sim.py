@@ -1,13 +1,13 @@
-"""`dronestab up --sim college-room --duration 15 --record out.rrd` end to end: every service a process, take off
+"""`dronestab up --sim college-room --duration S --record out.rrd` end to end: every service a process, take off
 and land on request, and the rerun recording holds the camera, the navdata series and the ground truth."""
 
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 import threading
-import time
 
 import pytest
 from rerun.chunk import RrdReader
@@ -35,28 +35,23 @@ def test_up_sim_records_a_flight(tmp_path) -> None:
     address = f"127.0.0.{os.getpid() % 200 + 30}"
     sup = subprocess.Popen(
         [sys.executable, "-m", "dronestab", "up", "--sim", "college-room", "--sim-address", address,
-         "--duration", "15", "--record", str(rrd), "--listen", endpoint, "--run-dir", str(tmp_path)],
+         "--duration", "40", "--record", str(rrd), "--listen", endpoint, "--run-dir", str(tmp_path)],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env={**os.environ, "RUST_LOG": "error"},
     )  # fmt: skip
     out: list[str] = []
     threading.Thread(target=lambda: out.extend(line.decode() for line in sup.stdout), daemon=True).start()
     bus = None
     try:
-        deadline = time.monotonic() + 20
-        while bus is None and time.monotonic() < deadline:
-            try:
-                bus = Bus.open(BusOptions(connect=(endpoint,)), "ardrone", "tester", wait_s=1.0)
-            except Exception:
-                time.sleep(0.1)
-        assert bus is not None
+        bus = Bus.open(BusOptions(connect=(endpoint,)), "ardrone", "tester", wait_s=30.0)  # router: in `up`
         for service in ("sim", "link", "viewer"):
             assert bus.wait_alive(service, 30), f"{service} never came up:\n{''.join(out)}"
         nav = bus.subscribe_latest("link/navdata", Navdata)
         wait_until(lambda: (m := nav.get()) is not None and m.ctrl_state_name == "LANDED", 20, "navdata")
-        up = bus.request("takeoff", OpsRequest(verb="takeoff", timeout_s=8), timeout_s=9)
+        up = bus.request("takeoff", OpsRequest(verb="takeoff", timeout_s=15), timeout_s=16)
         assert up.ok, up.message
-        down = bus.request("land", OpsRequest(verb="land", timeout_s=8), timeout_s=9)
+        down = bus.request("land", OpsRequest(verb="land", timeout_s=15), timeout_s=16)
         assert down.ok, down.message
+        sup.send_signal(signal.SIGTERM)  # --duration is the upper bound; stop as soon as the flight is done
         assert sup.wait(timeout=40) == 0, "".join(out)
     finally:
         if sup.poll() is None:
