@@ -1,0 +1,349 @@
+"""Every tunable of the control service in one place, with its unit, valid range (checked) and where it comes from.
+
+Role: plain frozen data, no behaviour. `ControlConfig` is built once (defaults or the CLI) and handed to the
+controller, the safety rules, the service and `dronestab tune`. Sources, as in services/sim/config.py:
+
+- [paper]   Škoda & Barták 2015, "Drone Control": four independent PID controllers (x, y, z, yaw), the I term set
+            to zero "to prevent the wind-up effect and overshooting", x/y outputs rotated into the drone frame and
+            used as the two tilt angles, z as vertical speed, yaw as rotational speed; the state predicted by the
+            expected latency is the input.
+- [tum]     tum_ardrone (ANCHORS.md): identified model (tilt τ 0.14 s, speed τ 1.7 s i.e. drag 0.58 1/s, yaw-rate
+            τ 0.04 s, vertical-speed τ 1.25 s), autopilot gains (roll/pitch Kp 0.5, Kd 0.35; gaz Kp 0.6, Kd 0.1,
+            Ki 0.001, clamp [-0.25, 0.8]; yaw Kp 0.05 per degree), commands re-sent at least every 110 ms.
+- [anchor]  the hold-limit model study (ANCHORS.md): robust PD with prediction Kp 1.41 / Kd 1.41 (PM 46°), without
+            prediction Kp 0.35 / Kd 0.50 (PM 45°), in u per m with 1 u = 24° of tilt; doubled here because our
+            1 u = `euler_angle_max` = 12°.
+- [proto]   the link's AT*CONFIG values (services/link/config.py): euler_angle_max 12°, control_vz_max 700 mm/s,
+            control_yaw 100°/s; its command timeout 150 ms.
+- [tuned]   chosen with `dronestab tune` (python-control, services/control/tune.py); each says the numbers.
+- [design]  DESIGN.md / the brief (safety rules).
+
+Units of the gains: a command fraction "u" in [-1, 1] is a fraction of the configured maximum (tilt
+`euler_angle_max`, vertical speed `control_vz_max`, yaw rate `control_yaw`), so x/y gains are in u per m, u per m/s,
+u per m·s; z gains in u (of control_vz_max) per m, per m/s, per m·s; yaw in u (of control_yaw) per rad.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from typing import Final
+
+DEG: Final = math.pi / 180.0
+
+
+class ControlConfigError(ValueError):
+    """A control tunable is out of its documented range."""
+
+
+def _check(owner: str, name: str, value: float, low: float, high: float) -> None:
+    if not (math.isfinite(value) and low <= value <= high):
+        raise ControlConfigError(f"{owner}.{name} = {value!r} outside [{low}, {high}]")
+
+
+def _check_fields(obj: object, ranges: dict[str, tuple[float, float]]) -> None:
+    for name, (low, high) in ranges.items():
+        _check(type(obj).__name__, name, float(getattr(obj, name)), low, high)
+
+
+@dataclass(frozen=True, slots=True)
+class PidGains:
+    """Gains and limits of one PID axis (units per axis: see the module docstring)."""
+
+    kp: float
+    """[u per unit of error] 0–20. Proportional gain."""
+    kd: float = 0.0
+    """[u per unit/s] 0–20. Derivative gain, applied to (reference rate − **estimated** rate), never to a
+    differenced error."""
+    ki: float = 0.0
+    """[u per unit·s] 0–10. Integral gain; 0 disables the integrator (the paper's choice)."""
+    i_limit: float = 0.2
+    """[u] 0–1. Anti-windup: the integral term |ki·∫e| never exceeds this; it also stops integrating while the
+    output is saturated in the error's direction (conditional integration)."""
+    out_min: float = -1.0
+    """[u] -1–0. Lower output clamp."""
+    out_max: float = 1.0
+    """[u] 0–1. Upper output clamp."""
+
+    def __post_init__(self) -> None:
+        _check_fields(
+            self,
+            {
+                "kp": (0.0, 20.0),
+                "kd": (0.0, 20.0),
+                "ki": (0.0, 10.0),
+                "i_limit": (0.0, 1.0),
+                "out_min": (-1.0, 0.0),
+                "out_max": (0.0, 1.0),
+            },
+        )
+        if self.out_max - self.out_min <= 0.0:
+            raise ControlConfigError(f"PidGains output range [{self.out_min}, {self.out_max}] is empty")
+
+
+@dataclass(frozen=True, slots=True)
+class ModelConfig:
+    """The identified closed-loop model of the AR.Drone 2 (per horizontal axis) and the loop's delays: used by
+    `dronestab tune` and by the goto feed-forward. Must match what the link configures on the drone."""
+
+    euler_angle_max_rad: float = 12.0 * DEG
+    """[rad] 0.05–0.52. Tilt of a ±1 roll/pitch fraction. [proto] the link's control:euler_angle_max (12°)."""
+    control_vz_max_m_s: float = 0.7
+    """[m/s] 0.2–2. Vertical speed of a ±1 vz fraction. [proto] control_vz_max 700 mm/s."""
+    control_yaw_rad_s: float = 100.0 * DEG
+    """[rad/s] 0.7–6.11. Yaw rate of a ±1 yaw fraction. [proto] control_yaw 100°/s."""
+    tilt_time_constant_s: float = 1.0 / 7.0
+    """[s] 0.02–1. Roll/pitch follow their reference with this first-order lag. [tum] 1/c3 = 0.143 s."""
+    speed_drag_1_s: float = 0.58
+    """[1/s] 0–5. Horizontal speed decays at this rate (v̇ = g·tilt − drag·v). [tum] c1 = 0.58 (τ 1.72 s)."""
+    vz_time_constant_s: float = 1.25
+    """[s] 0.05–5. Vertical speed follows its reference with this lag. [tum] 1/c7 = 1.25 s."""
+    yaw_rate_time_constant_s: float = 0.04
+    """[s] 0.005–1. Yaw rate follows its reference with this lag. [tum] 1/c5 = 0.04 s."""
+    loop_delay_s: float = 0.2
+    """[s] 0–1. Measurement → actuation delay without prediction: video ~0.135 s + commands ~0.06 s. [anchor]
+    [paper] (the paper's 0.2 s prediction horizon covers it)."""
+    prediction_horizon_s: float = 0.2
+    """[s] 0–1. How far ahead fusion predicts (FusionState.predicted). [paper] 0.2 s."""
+
+    def __post_init__(self) -> None:
+        _check_fields(
+            self,
+            {
+                "euler_angle_max_rad": (0.05, 0.52),
+                "control_vz_max_m_s": (0.2, 2.0),
+                "control_yaw_rad_s": (0.7, 6.11),
+                "tilt_time_constant_s": (0.02, 1.0),
+                "speed_drag_1_s": (0.0, 5.0),
+                "vz_time_constant_s": (0.05, 5.0),
+                "yaw_rate_time_constant_s": (0.005, 1.0),
+                "loop_delay_s": (0.0, 1.0),
+                "prediction_horizon_s": (0.0, 1.0),
+            },
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyConfig:
+    """When the controller gives the drone back to its firmware hover, or lands it (safety.py)."""
+
+    max_state_age_s: float = 0.3
+    """[s] 0.05–2. A fusion state whose sample is older than this → hover. [design] 0.3 s."""
+    max_navdata_age_s: float = 0.5
+    """[s] 0.05–5. Navdata older than this (battery, emergency and flying state unknown) → hover. [estimate] the
+    link publishes navdata at 15–200 Hz; 0.5 s is many lost packets."""
+    max_position_cov_trace_m2: float = 0.25
+    """[m²] 0.001–100. Trace of the position covariance (x, y, z) above this → hover (σ ≈ 0.29 m per axis).
+    [estimate] tum fuses vision with 0.2² m² per axis; a trace beyond 6× that means the estimate is lost."""
+    max_vision_lost_s: float = 1.5
+    """[s] 0–60. Vision lost (fusion on navdata alone) longer than this while a vision-based mode flies → hover.
+    [estimate] navdata dead reckoning drifts ~1 cm/s (ANCHORS.md): 1.5 s is ~2 cm."""
+    require_map: bool = True
+    """Hold and goto need the visual map (FusionState.vision_used); they are refused before it exists and the
+    vision-lost rule applies to them. False: they may fly on navdata alone (drifts ~20 cm in 20 s)."""
+    land_battery_pct: float = 15.0
+    """[%] 0–100. Battery below this → land. [estimate] the firmware's own VBAT_LOW comes at 20 %."""
+    land_on_low_battery_flag: bool = True
+    """The firmware's VBAT_LOW state bit also lands the drone."""
+    geofence_radius_m: float = 3.0
+    """[m] 0.2–1000. Horizontal distance from the world origin (the first keyframe) beyond which → hover, then
+    land. [estimate] a room."""
+    geofence_altitude_m: float = 2.5
+    """[m] 0.3–100. Height above the floor (navdata ultrasound altitude) beyond which → hover, then land.
+    [estimate] below a 3 m ceiling, inside the firmware's altitude_max 3 m."""
+    geofence_min_altitude_m: float = 0.3
+    """[m] 0–5. Goto targets lower than this above the floor are refused. [estimate] the firmware hovers ≥ 0.3 m."""
+    geofence_hover_s: float = 1.0
+    """[s] 0–30. After a geofence breach, firmware hover this long before landing. [estimate]"""
+
+    def __post_init__(self) -> None:
+        _check_fields(
+            self,
+            {
+                "max_state_age_s": (0.05, 2.0),
+                "max_navdata_age_s": (0.05, 5.0),
+                "max_position_cov_trace_m2": (0.001, 100.0),
+                "max_vision_lost_s": (0.0, 60.0),
+                "land_battery_pct": (0.0, 100.0),
+                "geofence_radius_m": (0.2, 1000.0),
+                "geofence_altitude_m": (0.3, 100.0),
+                "geofence_min_altitude_m": (0.0, 5.0),
+                "geofence_hover_s": (0.0, 30.0),
+            },
+        )
+        if self.geofence_min_altitude_m >= self.geofence_altitude_m:
+            raise ControlConfigError("SafetyConfig.geofence_min_altitude_m must be below geofence_altitude_m")
+
+
+@dataclass(frozen=True, slots=True)
+class GotoConfig:
+    """The goto mode: a straight-line reference with a trapezoidal speed profile, then arrival (behaviours.py)."""
+
+    speed_m_s: float = 0.5
+    """[m/s] 0.02–3. Cruise speed of the reference. [estimate] slow enough for PTAM to keep tracking indoors."""
+    accel_m_s2: float = 0.5
+    """[m/s²] 0.05–5. Acceleration of the reference (≈ 2.9° of tilt). [estimate]"""
+    yaw_rate_rad_s: float = 30.0 * DEG
+    """[rad/s] 0.05–3. Turn rate of the yaw reference. [tum] fast yaw makes PTAM lose tracking: 30°/s."""
+    arrive_position_m: float = 0.08
+    """[m] 0.01–2. Arrived when within this distance (3-D) of the goal ... [estimate]"""
+    arrive_speed_m_s: float = 0.1
+    """[m/s] 0.01–2. ... moving slower than this ... [estimate]"""
+    arrive_yaw_rad: float = 5.0 * DEG
+    """[rad] 0.005–1. ... within this yaw ... [estimate]"""
+    arrive_dwell_s: float = 0.3
+    """[s] 0–10. ... for this long. [estimate]"""
+
+    def __post_init__(self) -> None:
+        _check_fields(
+            self,
+            {
+                "speed_m_s": (0.02, 3.0),
+                "accel_m_s2": (0.05, 5.0),
+                "yaw_rate_rad_s": (0.05, 3.0),
+                "arrive_position_m": (0.01, 2.0),
+                "arrive_speed_m_s": (0.01, 2.0),
+                "arrive_yaw_rad": (0.005, 1.0),
+                "arrive_dwell_s": (0.0, 10.0),
+            },
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class InitConfig:
+    """The automatic map-initialisation manoeuvre (behaviours.py): hold, keyframe, baseline move, hold, keyframe."""
+
+    settle_min_s: float = 1.0
+    """[s] 0–30. Hold at least this long before each keyframe ... [tum] autoInit hovers 0.8 s before keyframe 2."""
+    settle_max_s: float = 5.0
+    """[s] 0.1–60. ... and at most this long (then the keyframe is taken anyway). [estimate]"""
+    settle_speed_m_s: float = 0.05
+    """[m/s] 0.005–1. ... until slower than this. [estimate]"""
+    baseline_right_m: float = 0.10
+    """[m] -2–2. The known baseline: move this far to the right (body −y) between the keyframes; negative = left.
+    [paper] "move the drone 10 cm to the right"."""
+    baseline_speed_m_s: float = 0.1
+    """[m/s] 0.02–1. Speed of the baseline move. [estimate] slow: navdata-only dead reckoning is good over ~1 s."""
+    keyframe_timeout_s: float = 3.0
+    """[s] 0.2–30. An ops/keyframe without a reply after this fails the manoeuvre. [estimate]"""
+
+    def __post_init__(self) -> None:
+        _check_fields(
+            self,
+            {
+                "settle_min_s": (0.0, 30.0),
+                "settle_max_s": (0.1, 60.0),
+                "settle_speed_m_s": (0.005, 1.0),
+                "baseline_right_m": (-2.0, 2.0),
+                "baseline_speed_m_s": (0.02, 1.0),
+                "keyframe_timeout_s": (0.2, 30.0),
+            },
+        )
+        if self.settle_min_s > self.settle_max_s:
+            raise ControlConfigError("InitConfig.settle_min_s must not exceed settle_max_s")
+        if abs(self.baseline_right_m) < 0.02:
+            raise ControlConfigError("InitConfig.baseline_right_m must be at least 2 cm (a baseline to triangulate)")
+
+
+@dataclass(frozen=True, slots=True)
+class LandConfig:
+    """The land mode: ask the link (ops/land) and hover until it confirms."""
+
+    timeout_s: float = 10.0
+    """[s] 1–60. How long one ops/land request may take (the link replies once LANDED). [estimate] ~3 s from 1 m."""
+    retry_s: float = 1.0
+    """[s] 0.1–30. Wait before asking again after a failed ops/land. [estimate]"""
+    attempts: int = 5
+    """[-] 1–100. Failed ops/land requests before the land mode gives up (the firmware's own watchdog and
+    low-battery landing remain). [estimate]"""
+
+    def __post_init__(self) -> None:
+        _check_fields(self, {"timeout_s": (1.0, 60.0), "retry_s": (0.1, 30.0), "attempts": (1, 100)})
+
+
+def _xy_gains() -> PidGains:
+    # [tuned] with `dronestab tune` at the configured delays: with the 0.2 s prediction the residual loop delay is
+    # half a 30 Hz control period (16.7 ms): phase margin 48.7°, gain margin 21.9 dB, back from a step within 10 %
+    # in 2.0 s and 2 % in 3.2 s, no overshoot; 44.8° even if the prediction leaves 33 ms. The anchor's robust PD
+    # (Kp 1.41, Kd 1.41 per 24° = 2.82 / 2.82 per 12°) keeps only 45.9° (41.3° at 33 ms); Kp −11 %, Kd −22 % buys
+    # 3° of margin for +20 % RMS turbulence error (7.5 vs 6.3 mm at σ_d 0.05 m/s², linear model).
+    return PidGains(kp=2.5, kd=2.2, ki=0.0, i_limit=0.2, out_min=-0.6, out_max=0.6)
+
+
+def _xy_unpredicted_gains() -> PidGains:
+    # [anchor] the robust PD without prediction (0.35 / 0.50 per 24° → 0.70 / 1.00 per 12°): phase margin 45.9° at
+    # the full 0.2 s loop delay + 16.7 ms sampling (`dronestab tune`).
+    return PidGains(kp=0.7, kd=1.0, ki=0.0, i_limit=0.2, out_min=-0.6, out_max=0.6)
+
+
+def _z_gains() -> PidGains:
+    # [tuned] tum's gaz Kp 0.6, Kd 0.1 (at its 0.6 m/s per u: 0.5 / 0.1 here) is a 0.32 rad/s loop: in the simulator
+    # (vertical turbulence 0.025 m/s² RMS) a hold's height error was 30–48 mm RMS. Kp 1.5, Kd 0.8: 0.81 rad/s,
+    # phase margin 67° with prediction and 58° without, 10 % settling 2.8 s, 6–9 % overshoot (`dronestab tune`);
+    # 15–22 mm RMS in the simulator (Kp 1.0 / Kd 0.5: 19–30 mm). tum's Ki 0.001 is negligible (the firmware's
+    # vertical-speed loop already removes a steady error): 0. Clamp: tum's [-0.25, 0.8] with its descent twice as
+    # fast per u (k = 2) → −0.43 here for the same 0.3 m/s down; −0.4.
+    return PidGains(kp=1.5, kd=0.8, ki=0.0, i_limit=0.1, out_min=-0.4, out_max=0.8)
+
+
+def _yaw_gains() -> PidGains:
+    # [tum] 0.05 u per degree (2.9 u per rad at 90°/s per u) is a 4.5 rad/s loop; fast yaw loses PTAM's tracking
+    # and leaves only ~25° of phase margin without prediction. 1.0 u per rad (1.75 rad/s bandwidth, PM > 60° at
+    # 0.2 s delay) and ±0.3 u (30°/s).
+    return PidGains(kp=1.0, kd=0.0, ki=0.0, i_limit=0.1, out_min=-0.3, out_max=0.3)
+
+
+@dataclass(frozen=True, slots=True)
+class ControlConfig:
+    """Everything the control service needs. Frozen and validated on construction."""
+
+    rate_hz: float = 30.0
+    """[Hz] 5–100. Control rate: a command on every new fusion state, at most this often, and at least at
+    rate/1.5 without one (stale checks, status). [paper] 30 Hz video; tum publishes its prediction at 30 Hz."""
+    command_ttl_ms: int = 150
+    """[ms] 20–1000. Validity of each command after its computation (the link hovers when it runs out; it also
+    applies its own 150 ms timeout). [tum] commands re-sent at least every 110 ms; 4.5 control periods."""
+    min_prediction_lead_s: float = 0.05
+    """[s] 0–1. FusionState.predicted must lie at least this far past now to count as a prediction; otherwise
+    the slower `xy_unpredicted` gains fly (the loop then carries the whole measurement delay). [tuned]"""
+    xy: PidGains = field(default_factory=_xy_gains)
+    """x/y in the world frame, output rotated into the body by yaw: u of euler_angle_max per m, per m/s, per m·s."""
+    xy_unpredicted: PidGains = field(default_factory=_xy_unpredicted_gains)
+    """x/y gains used while the fusion state carries no prediction (see min_prediction_lead_s)."""
+    z: PidGains = field(default_factory=_z_gains)
+    """Altitude: u of control_vz_max per m, per m/s, per m·s."""
+    yaw: PidGains = field(default_factory=_yaw_gains)
+    """Yaw: u of control_yaw per rad (D on the estimated yaw rate, per rad/s)."""
+    feedforward: bool = True
+    """Goto adds the model's tilt for the reference's acceleration and drag, (a_ref + drag·v_ref)/(g·tilt_max),
+    and v_ref/control_vz_max to the vertical output."""
+    model: ModelConfig = field(default_factory=ModelConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    goto: GotoConfig = field(default_factory=GotoConfig)
+    init: InitConfig = field(default_factory=InitConfig)
+    land: LandConfig = field(default_factory=LandConfig)
+
+    def __post_init__(self) -> None:
+        _check_fields(self, {"rate_hz": (5.0, 100.0), "command_ttl_ms": (20, 1000), "min_prediction_lead_s": (0, 1)})
+        if self.command_ttl_ms < 1000.0 / self.rate_hz:
+            raise ControlConfigError(
+                f"ControlConfig.command_ttl_ms {self.command_ttl_ms} is shorter than one control period "
+                f"({1000.0 / self.rate_hz:.0f} ms): every command would expire before the next"
+            )
+
+    @property
+    def period_s(self) -> float:
+        """[s] One control period."""
+        return 1.0 / self.rate_hz
+
+    def describe(self) -> dict[str, object]:
+        """The tunables as a nested dict (for `dronestab tune --json` and logs)."""
+
+        def conv(obj: object) -> object:
+            if hasattr(obj, "__dataclass_fields__"):
+                return {f.name: conv(getattr(obj, f.name)) for f in fields(obj)}  # type: ignore[arg-type]
+            return obj
+
+        result = conv(self)
+        assert isinstance(result, dict)
+        return result
