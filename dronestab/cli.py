@@ -193,6 +193,31 @@ def cmd_teleop(args: argparse.Namespace) -> int:
         return run_in_terminal(bus, cfg)
 
 
+def cmd_eval(args: argparse.Namespace) -> int:
+    from services.eval import hold
+
+    return int(hold.main_args(args))
+
+
+def cmd_fusion(args: argparse.Namespace) -> int:
+    from dronestab.bus import Bus
+    from services.fusion.config import FusionConfig
+    from services.fusion.service import SERVICE_NAME, run_fusion
+
+    cfg = FusionConfig.from_toml(args.fusion_config) if args.fusion_config else FusionConfig()
+    stop = _stop_event()
+    with Bus.open(_bus_options(args), args.drone_id, SERVICE_NAME) as bus:  # type: ignore[arg-type]
+        return run_fusion(cfg, bus, duration_s=args.duration, stop=stop)
+
+
+def cmd_fusion_identify(args: argparse.Namespace) -> int:
+    from services.fusion.config import FusionConfig
+    from services.fusion.identify import run
+
+    cfg = FusionConfig.from_toml(args.fusion_config) if args.fusion_config else None
+    return run(args.log, args.toml, sys.stdout, cfg)
+
+
 def cmd_router(args: argparse.Namespace) -> int:
     from dronestab.bus import open_router
 
@@ -344,6 +369,18 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--pade", type=int, default=5, help="Pade order of the delay, 3-8 (default 5)")
     tune.set_defaults(func=cmd_tune)
 
+    fus = sub.add_parser("fusion", help="the EKF service (navdata + visual pose → fusion/state) / identify the model")
+    fus.add_argument("--fusion-config", type=Path, metavar="FILE.toml", help="[fusion] tunables (FusionConfig)")
+    fus.add_argument("--duration", type=float, help="[s] stop after this long")
+    _add_bus_args(fus)
+    fus.set_defaults(func=cmd_fusion)
+    fus_sub = fus.add_subparsers(dest="fusion_command", metavar="SUBCOMMAND")
+    ident = fus_sub.add_parser("identify", help="least-squares model constants from a log (MCAP or JSONL)")
+    ident.add_argument("log", type=Path, metavar="LOG", help="MCAP recording or JSONL with navdata + commands")
+    ident.add_argument("--toml", type=Path, metavar="OUT.toml", help="also write the [fusion] snippet here")
+    ident.add_argument("--fusion-config", type=Path, metavar="FILE.toml", help="command scaling to assume")
+    ident.set_defaults(func=cmd_fusion_identify)
+
     ctl_p = sub.add_parser("ctl", help="operator requests: takeoff, land, emergency, trim, goto, status, ...")
     ctl_p.add_argument(
         "verb",
@@ -374,6 +411,21 @@ def build_parser() -> argparse.ArgumentParser:
     tele.add_argument("--tilt", type=float, default=0.3, help="tilt command while a key is held, fraction (0-1)")
     _add_bus_args(tele)
     tele.set_defaults(func=cmd_teleop)
+
+    ev = sub.add_parser("eval", help="evaluations on the simulator against ground truth")
+    ev_sub = ev.add_subparsers(dest="eval_command", metavar="SUBCOMMAND", required=True)
+    hold_p = ev_sub.add_parser("hold", help="the paper's experiment: hold, push 20 cm, measure 20 s later")
+    hold_p.add_argument("--scene", default="college-room")
+    hold_p.add_argument("--mode", action="append", choices=("onboard", "navdata", "oracle", "vision"),
+                        help="repeatable; default onboard, navdata, oracle")  # fmt: skip
+    hold_p.add_argument("--push", type=float, default=0.2, help="[m] sideways push (default 0.2)")
+    hold_p.add_argument("--duration", type=float, default=20.0, help="[s] measured after the push (default 20)")
+    hold_p.add_argument("--seeds", type=int, default=5, help="number of seeds (0..N-1)")
+    hold_p.add_argument("--video", action="store_true", help="render the camera even when no mode needs it")
+    hold_p.add_argument("--json", type=Path, default=Path("out/eval/hold.json"))
+    hold_p.add_argument("--plot", type=Path, help="PNG of the tracks and errors")
+    hold_p.add_argument("--work", type=Path, default=Path("out/eval/logs"), help="per-run service logs")
+    hold_p.set_defaults(func=cmd_eval)
 
     router = sub.add_parser("router", help="a Zenoh router (hub of the bus; every service connects to it)")
     router.add_argument(
