@@ -26,7 +26,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TextIO
+from typing import Any, TextIO
 
 log = logging.getLogger(__name__)
 
@@ -166,17 +166,46 @@ class Supervisor:
             self.say("supervisor", f"bus router on {', '.join(self.router_listen)}; logs in {self.run_dir}/run.log")
             bus = Bus.open(BusOptions(connect=self.connect), self.drone_id, "supervisor")
             rc = 1
+            watch = self._watch_liveliness(bus)
             try:
                 for child in self.children:
                     self._start(child)
                 self._watch(deadline)
                 self._land_if_flying(bus)
             finally:
+                watch.undeclare()
                 rc = self._stop_all()
                 bus.close()
         if self._log_file is not None:
             self._log_file.close()
         return rc
+
+    def _watch_liveliness(self, bus: object) -> Any:
+        """Turn the children's liveliness tokens appearing and vanishing into events (a hung process keeps
+        running but loses its token after the lease)."""
+        import zenoh
+
+        from schemas import topics
+
+        assert hasattr(bus, "session")
+        prefix = topics.alive_key(self.drone_id, "")
+
+        def on_token(sample: zenoh.Sample) -> None:
+            name = str(sample.key_expr)[len(prefix) :]
+            self.events.put(("alive", (name, sample.kind == zenoh.SampleKind.PUT)))
+
+        return bus.session.liveliness().declare_subscriber(topics.alive_key(self.drone_id, "*"), on_token)
+
+    def _on_alive(self, name: str, alive: bool) -> None:
+        child = next((c for c in self.children if c.spec.name == name), None)
+        if child is None or child.stopping:
+            return
+        running = child.proc is not None and child.proc.poll() is None
+        if alive:
+            child.backoff_s = BACKOFF_START_S  # it came up: the next crash starts the backoff again
+            self.say("supervisor", f"{name} is alive on the bus")
+        elif running:
+            self.say("supervisor", f"{name} lost its liveliness token while its process runs: hung or cut off?")
 
     def _watch(self, deadline: float | None) -> None:
         while not self.stop_requested.is_set():
@@ -192,10 +221,12 @@ class Supervisor:
                 kind, payload = self.events.get(timeout=0.1)
             except queue.Empty:
                 continue
+            assert isinstance(payload, tuple)
             if kind == "exit":
-                assert isinstance(payload, tuple)
                 exited_child, exited_proc, code = payload
                 self._on_exit(exited_child, exited_proc, int(code))
+            elif kind == "alive":
+                self._on_alive(str(payload[0]), bool(payload[1]))
 
     def _land_if_flying(self, bus: object) -> None:
         from dronestab.bus import Bus
