@@ -16,6 +16,7 @@ Modes (the baselines, in one run): `onboard` — PCMD flag 0, the firmware's hov
 
 from __future__ import annotations
 
+import collections
 import json
 import math
 import os
@@ -31,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from dronestab.bus import Bus, BusOptions, open_router
-from schemas import FusionState, Navdata, OpsRequest, SimTruth
+from schemas import ControlStatus, FusionState, Navdata, OpsRequest, SimTruth
 
 MODES = ("onboard", "navdata", "oracle", "vision")
 
@@ -110,7 +111,9 @@ def run_one(opts: HoldOptions, mode: str, seed: int, work: Path) -> RunResult:
         if not opts.video and mode != "vision":
             sim_args.append("--no-video")
         procs.append(_spawn(sim_args, endpoint, log))
-        link_args = ["link", "--drone", address] + ([] if opts.video or mode == "vision" else ["--no-video"])
+        link_args = ["link", "--drone", address, "--navdata-mode", "full"]  # 200 Hz navdata for the filter
+        if not opts.video and mode != "vision":
+            link_args.append("--no-video")
         procs.append(_spawn(link_args, endpoint, log))
         if mode != "onboard":
             procs.append(_spawn(["fusion"], endpoint, log))
@@ -140,6 +143,7 @@ def _fly(opts: HoldOptions, mode: str, seed: int, bus: Bus) -> RunResult:
         return RunResult(mode, seed, False, "no navdata reached the bus")
     truth_q = bus.subscribe_fifo("sim/truth", SimTruth, maxlen=200_000)
     fusion_q = bus.subscribe_fifo("fusion/state", FusionState, maxlen=200_000)
+    status_q = bus.subscribe_fifo("control/status", ControlStatus, maxlen=200_000)
     up = bus.request("takeoff", OpsRequest(verb="takeoff", timeout_s=15.0), timeout_s=16.0)
     if not up.ok:
         return RunResult(mode, seed, False, f"takeoff: {up.message}")
@@ -170,6 +174,10 @@ def _fly(opts: HoldOptions, mode: str, seed: int, bus: Bus) -> RunResult:
     states: list[FusionState] = []
     while (s := fusion_q.get()) is not None:
         states.append(s)
+    reasons: collections.Counter[str] = collections.Counter()
+    while (cs := status_q.get()) is not None:
+        if cs.t_sample_ns >= t_push_ns:
+            reasons[f"{cs.mode}:{cs.hovering_reason or 'flying'}"] += 1
     bus.request("land", OpsRequest(verb="land", timeout_s=15.0), timeout_s=16.0)
     if len(window) < 10:
         return RunResult(mode, seed, False, "too little ground truth after the push")
@@ -179,7 +187,7 @@ def _fly(opts: HoldOptions, mode: str, seed: int, bus: Bus) -> RunResult:
     outside = np.nonzero(err > opts.settle_band_m)[0]
     settle = float(t_rel[outside[-1]]) if len(outside) else 0.0
     res = RunResult(
-        mode, seed, True, "ok",
+        mode, seed, True, "control after the push: " + ", ".join(f"{k} x{v}" for k, v in reasons.most_common(4)),
         error_after_m=float(err[-1]),
         rms_m=float(np.sqrt(np.mean(err**2))),
         max_excursion_m=float(err.max()),
@@ -254,7 +262,9 @@ def run_eval(opts: HoldOptions, out_json: Path | None, png: Path | None, work: P
     for i, (mode, seed) in enumerate(((m, s) for m in opts.modes for s in opts.seeds), 1):
         r = run_one(opts, mode, seed, work)
         results.append(r)
-        done = f"error after {r.error_after_m:.3f} m, rms {r.rms_m:.3f} m" if r.ok else f"FAILED: {r.message}"
+        done = (
+            f"error after {r.error_after_m:.3f} m, rms {r.rms_m:.3f} m; {r.message}" if r.ok else f"FAILED: {r.message}"
+        )
         print(f"[{i}/{total}] {mode:<8} seed {seed}: {done}   ({time.monotonic() - t0:.0f} s)", flush=True)
     summary = summarise(results)
     print(format_table(summary, opts.scene))

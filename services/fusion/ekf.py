@@ -486,11 +486,15 @@ class FusionFilter:
             return
         L.consistent = 0
         if L.rejected >= cfg.vision_reset_frames:
-            self._rebase_on_vision(z, R)
+            self._rebase_on_vision(z, R, frame_change=False)
 
-    def _rebase_on_vision(self, z: Array, R: Array) -> None:
+    def _rebase_on_vision(self, z: Array, R: Array, frame_change: bool = True) -> None:
         """Jump the pose onto a visual pose: position and yaw from it, velocity and disturbance rotated with the
-        yaw change, the navdata yaw offset and the floor kept consistent with navdata (reset_counter + 1)."""
+        yaw change, the navdata yaw offset and the floor kept consistent with navdata.
+
+        `frame_change`: the world frame itself moved (the first map defines it): reset_counter + 1, so consumers
+        carry their targets over. A re-base inside the same map (vision kept disagreeing with a drifted estimate)
+        is a correction of the estimate, not of the frame: targets stay where they are in the world."""
         L = self.logic
         x = self.x
         P = self.P
@@ -523,7 +527,8 @@ class FusionFilter:
         L.consistent = 0
         L.rejected = 0
         L.last_vision_fused_ns = L.t_ns
-        L.reset_counter += 1
+        if frame_change:
+            L.reset_counter += 1
         L.counters.vision_resets += 1
         L.counters.vision_fused += 1
 

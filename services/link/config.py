@@ -60,7 +60,9 @@ class LinkConfig:
     config_ack_timeout_s: float = 1.0  # [s] 0.1-10: resend a CONFIG whose ack (state bit 6) did not come
     video_reconnect_s: float = 0.5  # [s] 0.05-10: wait between video reconnect attempts
     status_period_s: float = 1.0  # [s] 0.1-10: link/status period
-    navdata_min_latency_ms: float = 2.0  # [ms] 0-200: least drone->host navdata latency (clock offset model)
+    # [ms] 0-200: the least drone->host navdata latency of the clock-offset model (the one-way delay cannot be
+    # observed, only bounded): the paper's ~60 ms WiFi latency, which the simulator reproduces.
+    navdata_min_latency_ms: float = 60.0
     video_capture_latency_ms: float = 0.0  # [ms] 0-500: PaVE timestamp to exposure (0: stamp = exposure)
     clock_window_s: float = 10.0  # [s] 1-600: window of the running min-offset clock estimate
     takeoff_timeout_s: float = 10.0  # [s] 1-60: ops/takeoff fails if not HOVERING/FLYING by then
