@@ -86,9 +86,14 @@ def test_link_flies_the_simulator(sim_and_link) -> None:
     down = bus.request("land", OpsRequest(verb="land", timeout_s=15), timeout_s=17)
     assert down.ok, down.message
     wait_until(lambda: truth.get().T_world_body.position.z < 0.1, 5, "on the ground")
+
     # Ground truth at every physics step in the TUM file (5 ms steps), timestamps on the bus clock.
-    lines = [ln.split() for ln in truth_file.read_text().splitlines() if not ln.startswith("#")]
-    assert len(lines) > 1000 and all(len(ln) == 8 for ln in lines[:100])
+    def tum_lines() -> list[list[str]]:
+        return [ln.split() for ln in truth_file.read_text().splitlines() if not ln.startswith("#")]
+
+    wait_until(lambda: len(tum_lines()) > 1000, 20, "the TUM file (buffered writes)")
+    lines = tum_lines()
+    assert all(len(ln) == 8 for ln in lines[:100])
     stamps = np.array([float(ln[0]) for ln in lines[-400:]])
     assert np.allclose(np.diff(stamps), 0.005, atol=1e-4)
 
