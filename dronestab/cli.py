@@ -60,6 +60,10 @@ def cmd_link(args: argparse.Namespace) -> int:
     from services.link.config import LinkConfig
     from services.link.service import SERVICE_NAME, run_link
 
+    if args.mock:
+        return cmd_mock_link(args)
+    if args.lockstep:
+        raise ValueError("--lockstep needs --mock SCENE")
     cfg = LinkConfig(
         drone_address=args.drone,
         navdata_port=args.navdata_port,
@@ -73,6 +77,32 @@ def cmd_link(args: argparse.Namespace) -> int:
     stop = _stop_event()
     with Bus.open(_bus_options(args), args.drone_id, SERVICE_NAME) as bus:  # type: ignore[arg-type]
         return run_link(cfg, bus, duration_s=args.duration, stop=stop)
+
+
+def cmd_mock_link(args: argparse.Namespace) -> int:
+    from dronestab.bus import Bus
+    from services.link.config import LinkConfig
+    from services.link.mock import SERVICE_NAME, MockOptions, run_mock_link
+
+    cfg = LinkConfig(
+        video_enabled=not args.no_video,
+        navdata_mode=args.navdata_mode,
+        command_timeout_ms=args.command_timeout_ms,
+        send_rate_hz=args.send_rate_hz,
+    )
+    opts = MockOptions(
+        scene=args.mock,
+        seed=args.seed,
+        wind_mean_mps=args.wind,
+        scenario=args.scenario,
+        truth_file=args.truth_file,
+        oracle_vision=args.oracle_vision,
+        lockstep=args.lockstep,
+        speed=args.speed,
+    )
+    stop = _stop_event()
+    with Bus.open(_bus_options(args), args.drone_id, SERVICE_NAME) as bus:  # type: ignore[arg-type]
+        return run_mock_link(opts, cfg, bus, duration_s=args.duration, stop=stop)
 
 
 def cmd_link_inspect(args: argparse.Namespace) -> int:
@@ -324,6 +354,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     link.add_argument("--send-rate-hz", type=float, default=30.0, help="[Hz] AT sender rate (default 30)")
     link.add_argument("--duration", type=float, help="[s] stop after this long")
+    mock = link.add_argument_group("mock link (the simulator in this process, no sockets: for integration tests)")
+    mock.add_argument("--mock", metavar="SCENE", help="fly an in-process simulated drone in SCENE (e.g. college-room)")
+    mock.add_argument("--lockstep", action="store_true", help="simulation time in fixed ticks, paced by --speed")
+    mock.add_argument(
+        "--speed", type=float, default=1.0, help="lock-step sim seconds per wall second, 0 = unpaced (default 1)"
+    )
+    mock.add_argument("--seed", type=int, default=0, help="seed of every random process of the simulator")
+    mock.add_argument("--wind", type=float, metavar="SPEED", help="[m/s] mean wind speed instead of the scene's")
+    mock.add_argument("--scenario", type=Path, metavar="FILE.toml", help="timed pushes, wind changes, camera faults")
+    mock.add_argument("--truth-file", type=Path, metavar="FILE.tum", help="ground truth at every physics step (TUM)")
+    mock.add_argument("--oracle-vision", action="store_true", help="also publish the simulator's stand-in vision/pose")
     _add_bus_args(link)
     link.set_defaults(func=cmd_link)
     link_sub = link.add_subparsers(dest="link_command", metavar="SUBCOMMAND")

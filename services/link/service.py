@@ -1,11 +1,19 @@
-"""`dronestab link`: the thin service that wires LinkCore to the drone's sockets and to the bus.
+"""`dronestab link`: the thin service that wires LinkCore to the drone (through a `DroneTransport`) and to the bus.
+
+The drone-facing I/O is a small transport interface: `send_at`, `send_navdata_trigger`, `recv_navdata`,
+`open_video` (a byte stream of PaVE records). `UdpTcpTransport` is the real one (UDP 5556 / 5554, TCP 5555);
+the mock link (`services/link/mock.py`) passes an in-process one, so everything above the transport — LinkCore,
+the PaVE parser, clock mapping, publishing, ops — is the same code for the drone, the simulator and the mock.
 
 Threads (all daemon, all stopped by `stop()`):
-- navdata: receives UDP navdata from the drone, feeds LinkCore, publishes `link/navdata`;
+- navdata: receives navdata from the drone, feeds LinkCore, publishes `link/navdata` (`handle_navdata`);
 - sender: every 1/send_rate_hz sends the AT datagrams of one LinkCore tick to UDP 5556, and the navdata trigger
-  when navdata is silent;
-- video: TCP 5555 client with reconnect; PaVE records → `link/video` (one access unit per message);
+  when navdata is silent (`send_tick`);
+- video: TCP 5555 client with reconnect; PaVE records → `link/video` (one access unit per message,
+  `handle_video_bytes`);
 - status: publishes `link/status` every status_period_s.
+`start(io_threads=False)` starts only the status thread: a caller that steps time itself (the mock link in
+lock-step) then calls `handle_navdata`, `send_tick` and `handle_video_bytes`.
 Bus callbacks only hand `control/command` to LinkCore (non-blocking). Operator requests (`ops/takeoff`, `land`,
 `emergency`, `trim`, `calibrate_magneto`) run on the bus's worker threads and reply once navdata shows the change.
 """
@@ -18,6 +26,7 @@ import socket
 import threading
 import time
 from collections.abc import Callable
+from typing import Protocol
 
 from schemas.control_command import ControlCommand
 from schemas.link_status import LinkStatus
@@ -40,10 +49,113 @@ Major = nd.CtrlStateMajor
 MINOR_MAGNETO_CALIB = 12  # HOVERING minor while the magnetometer calibration runs
 
 
-class LinkService:
-    """Runs one drone connection on the bus. `clock_ns` is the bus clock (time.time_ns)."""
+class VideoStream(Protocol):
+    """One connection to the drone's video stream (TCP 5555 on the real drone)."""
 
-    def __init__(self, cfg: LinkConfig, bus: object, clock_ns: Callable[[], int] = time.time_ns) -> None:
+    def recv(self, timeout_s: float) -> bytes | None:
+        """The next bytes of the PaVE stream: None if none came within `timeout_s`, b"" once the drone closed the
+        stream. Raises OSError if the stream broke."""
+        ...
+
+    def close(self) -> None: ...
+
+
+class DroneTransport(Protocol):
+    """The link's drone-facing I/O. Sends may raise OSError (the sender counts it and keeps going)."""
+
+    description: str  # where the drone is, for link/status and messages (its IPv4 address on the real link)
+    video_endpoint: str  # where the video stream is, for messages ("address:port")
+
+    def send_at(self, datagram: bytes) -> None:
+        """One AT datagram to the drone (UDP 5556)."""
+        ...
+
+    def send_navdata_trigger(self, datagram: bytes) -> None:
+        """The navdata trigger (UDP to 5554): navdata flows to its source from then on."""
+        ...
+
+    def recv_navdata(self, timeout_s: float) -> bytes | None:
+        """The next navdata datagram, or None if none came within `timeout_s`. Raises OSError when broken."""
+        ...
+
+    def open_video(self) -> VideoStream:
+        """Connect to the video stream. Raises OSError if the drone does not accept."""
+        ...
+
+    def close(self) -> None: ...
+
+
+class _TcpVideoStream:
+    def __init__(self, sock: socket.socket) -> None:
+        self._sock = sock
+        self._timeout_s = SOCKET_POLL_S
+        sock.settimeout(SOCKET_POLL_S)
+
+    def recv(self, timeout_s: float) -> bytes | None:
+        if timeout_s != self._timeout_s:
+            self._sock.settimeout(timeout_s)
+            self._timeout_s = timeout_s
+        try:
+            return self._sock.recv(65536)
+        except TimeoutError:
+            return None
+
+    def close(self) -> None:
+        self._sock.close()
+
+
+class UdpTcpTransport:
+    """The real drone's sockets: AT to UDP 5556, the trigger from and navdata to one UDP socket (5554), PaVE
+    over TCP 5555. Bound to 127.0.0.1 for a drone on a loopback address (the simulator), else to every
+    interface."""
+
+    def __init__(self, cfg: LinkConfig) -> None:
+        self.cfg = cfg
+        self.description = cfg.drone_address
+        self.video_endpoint = f"{cfg.drone_address}:{cfg.video_port}"
+        self._local_ip = "127.0.0.1" if cfg.is_loopback else "0.0.0.0"
+        self._nav_timeout_s = SOCKET_POLL_S
+        self._nav_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._nav_sock.bind((self._local_ip, 0))
+        self._nav_sock.settimeout(SOCKET_POLL_S)
+        self._at_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._at_sock.bind((self._local_ip, 0))
+
+    def send_at(self, datagram: bytes) -> None:
+        self._at_sock.sendto(datagram, (self.cfg.drone_address, self.cfg.at_port))
+
+    def send_navdata_trigger(self, datagram: bytes) -> None:
+        self._nav_sock.sendto(datagram, (self.cfg.drone_address, self.cfg.navdata_port))
+
+    def recv_navdata(self, timeout_s: float) -> bytes | None:
+        if timeout_s != self._nav_timeout_s:
+            self._nav_sock.settimeout(timeout_s)
+            self._nav_timeout_s = timeout_s
+        try:
+            data, _addr = self._nav_sock.recvfrom(MAX_NAVDATA_BYTES + 1)
+        except TimeoutError:
+            return None
+        return data
+
+    def open_video(self) -> VideoStream:
+        return _TcpVideoStream(socket.create_connection((self.cfg.drone_address, self.cfg.video_port), timeout=1.0))
+
+    def close(self) -> None:
+        self._nav_sock.close()
+        self._at_sock.close()
+
+
+class LinkService:
+    """Runs one drone connection on the bus. `clock_ns` is the bus clock (time.time_ns); `transport` is the drone
+    (default: the real sockets, `UdpTcpTransport(cfg)`)."""
+
+    def __init__(
+        self,
+        cfg: LinkConfig,
+        bus: object,
+        clock_ns: Callable[[], int] = time.time_ns,
+        transport: DroneTransport | None = None,
+    ) -> None:
         from dronestab.bus import Bus  # local: keeps the core importable without zenoh
 
         assert isinstance(bus, Bus)
@@ -58,12 +170,8 @@ class LinkService:
         self._pub_status = bus.publisher("link/status", LinkStatus)
         self._video_lock = threading.Lock()
         self._video = {"records": 0, "garbage": 0, "reconnects": 0, "connected": False}
-        self._local_ip = "127.0.0.1" if cfg.is_loopback else "0.0.0.0"
-        self._nav_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._nav_sock.bind((self._local_ip, 0))
-        self._nav_sock.settimeout(SOCKET_POLL_S)
-        self._at_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._at_sock.bind((self._local_ip, 0))
+        self._video_parser = PaveStreamParser()
+        self.transport: DroneTransport = transport if transport is not None else UdpTcpTransport(cfg)
         bus.subscribe("control/command", ControlCommand, self._on_command)
         for verb, handler in (
             ("takeoff", self._op_takeoff),
@@ -75,19 +183,18 @@ class LinkService:
             bus.serve_ops(verb, handler)
 
     # --- lifecycle -----------------------------------------------------------------------------------------
-    def start(self) -> None:
-        targets: list[tuple[str, Callable[[], None]]] = [
-            ("navdata", self._navdata_loop),
-            ("sender", self._sender_loop),
-            ("status", self._status_loop),
-        ]
-        if self.cfg.video_enabled:
-            targets.append(("video", self._video_loop))
+    def start(self, io_threads: bool = True) -> None:
+        """Start the threads; `io_threads=False`: the status thread only (the caller drives the drone I/O)."""
+        targets: list[tuple[str, Callable[[], None]]] = [("status", self._status_loop)]
+        if io_threads:
+            targets = [("navdata", self._navdata_loop), ("sender", self._sender_loop), *targets]
+            if self.cfg.video_enabled:
+                targets.append(("video", self._video_loop))
         for name, target in targets:
             t = threading.Thread(target=self._guard(name, target), name=f"link-{name}", daemon=True)
             t.start()
             self._threads.append(t)
-        log.info("link to %s started (navdata %s mode)", self.cfg.drone_address, self.cfg.navdata_mode)
+        log.info("link to %s started (navdata %s mode)", self.transport.description, self.cfg.navdata_mode)
 
     def _guard(self, name: str, target: Callable[[], None]) -> Callable[[], None]:
         def run() -> None:
@@ -112,44 +219,72 @@ class LinkService:
         try:
             self.core.set_command(ControlCommand(hover=True, t_sample_ns=self.now_ns()), self.now_ns())
             for dgram in self.core.tick(self.now_ns()):
-                self._at_sock.sendto(dgram, (self.cfg.drone_address, self.cfg.at_port))
+                self.transport.send_at(dgram)
         except OSError:
             pass
-        self._nav_sock.close()
-        self._at_sock.close()
+        self.transport.close()
+
+    # --- drone I/O, one event at a time (the threads below, or a caller stepping time itself) ----------------
+    def handle_navdata(self, data: bytes, receipt_ns: int) -> None:
+        """One navdata datagram received at `receipt_ns` (bus clock): LinkCore, then `link/navdata`."""
+        msg = self.core.on_navdata(data, receipt_ns)
+        if msg is not None:
+            self._pub_navdata.put(msg)
+
+    def send_tick(self, now_ns: int) -> None:
+        """One sender tick: the navdata trigger when due, then the AT datagrams of LinkCore's tick."""
+        try:
+            if self.core.needs_trigger(now_ns):
+                self.transport.send_navdata_trigger(NAVDATA_TRIGGER)
+                self.core.mark_triggered(now_ns)
+            for dgram in self.core.tick(now_ns):
+                self.transport.send_at(dgram)
+        except OSError as exc:  # e.g. network unreachable while the WiFi is down: keep trying
+            self.core.counters.last_error = f"send: {exc}"
+
+    def handle_video_bytes(self, data: bytes, receipt_ns: int) -> None:
+        """Bytes of the PaVE stream received at `receipt_ns`: every complete record → `link/video`, its sample
+        time the drone timestamp mapped to the bus clock (never after receipt) minus the capture latency."""
+        latency_ns = int(self.cfg.video_capture_latency_ms * 1e6)
+        parser = self._video_parser
+        garbage_before = parser.stats.garbage_bytes
+        for record in parser.feed(data):
+            if record.is_advertisement or not record.payload:
+                continue
+            t = self.core.clock.drone_ms_to_bus_ns(record.header.timestamp_ms)
+            t_sample = (t if t is not None and t <= receipt_ns else receipt_ns) - latency_ns
+            self._pub_video.put(pave_to_message(record, max(t_sample, 0)))
+            with self._video_lock:
+                self._video["records"] += 1
+        with self._video_lock:
+            self._video["garbage"] += parser.stats.garbage_bytes - garbage_before
+
+    def set_video_connected(self, connected: bool) -> None:
+        """For link/status; a new connection starts the PaVE parser afresh."""
+        if connected:
+            self._video_parser.reset()
+        with self._video_lock:
+            self._video["connected"] = connected
 
     # --- threads -------------------------------------------------------------------------------------------
     def _navdata_loop(self) -> None:
         while not self._stop.is_set():
             try:
-                data, _addr = self._nav_sock.recvfrom(MAX_NAVDATA_BYTES + 1)
-            except TimeoutError:
-                continue
+                data = self.transport.recv_navdata(SOCKET_POLL_S)
             except OSError as exc:
                 if self._stop.is_set():
                     return
                 self.core.counters.last_error = f"navdata socket: {exc}"
                 self._stop.wait(SOCKET_POLL_S)
                 continue
-            msg = self.core.on_navdata(data, self.now_ns())
-            if msg is not None:
-                self._pub_navdata.put(msg)
+            if data is not None:
+                self.handle_navdata(data, self.now_ns())
 
     def _sender_loop(self) -> None:
         period = 1.0 / self.cfg.send_rate_hz
         next_t = time.monotonic()
-        drone_at = (self.cfg.drone_address, self.cfg.at_port)
-        drone_nav = (self.cfg.drone_address, self.cfg.navdata_port)
         while not self._stop.is_set():
-            now = self.now_ns()
-            try:
-                if self.core.needs_trigger(now):
-                    self._nav_sock.sendto(NAVDATA_TRIGGER, drone_nav)
-                    self.core.mark_triggered(now)
-                for dgram in self.core.tick(now):
-                    self._at_sock.sendto(dgram, drone_at)
-            except OSError as exc:  # e.g. network unreachable while the WiFi is down: keep trying
-                self.core.counters.last_error = f"send: {exc}"
+            self.send_tick(self.now_ns())
             next_t += period
             delay = next_t - time.monotonic()
             if delay < -period:  # fell behind (suspended?): do not burst to catch up
@@ -158,8 +293,6 @@ class LinkService:
             self._stop.wait(max(delay, 0.0))
 
     def _video_loop(self) -> None:
-        addr = (self.cfg.drone_address, self.cfg.video_port)
-        parser = PaveStreamParser()
         first = True
         while not self._stop.is_set():
             if not first:
@@ -170,52 +303,36 @@ class LinkService:
                     return
             first = False
             try:
-                sock = socket.create_connection(addr, timeout=1.0)
+                stream = self.transport.open_video()
             except OSError as exc:
-                self.core.counters.last_error = f"video connect {addr[0]}:{addr[1]}: {exc}"
+                self.core.counters.last_error = f"video connect {self.transport.video_endpoint}: {exc}"
                 continue
-            parser.reset()
-            sock.settimeout(SOCKET_POLL_S)
-            with self._video_lock:
-                self._video["connected"] = True
+            self.set_video_connected(True)
             try:
-                self._read_video(sock, parser)
+                self._read_video(stream)
             finally:
-                sock.close()
-                with self._video_lock:
-                    self._video["connected"] = False
+                stream.close()
+                self.set_video_connected(False)
 
-    def _read_video(self, sock: socket.socket, parser: PaveStreamParser) -> None:
-        latency_ns = int(self.cfg.video_capture_latency_ms * 1e6)
+    def _read_video(self, stream: VideoStream) -> None:
         silence_s = 0.0
         while not self._stop.is_set():
             try:
-                data = sock.recv(65536)
-            except TimeoutError:
+                data = stream.recv(SOCKET_POLL_S)
+            except OSError as exc:
+                self.core.counters.last_error = f"video: {exc}"
+                return
+            if data is None:
                 silence_s += SOCKET_POLL_S
                 if silence_s > 2.0:  # a stream silent for 2 s is dead: reconnect
                     self.core.counters.last_error = "video stream silent for 2 s"
                     return
                 continue
-            except OSError as exc:
-                self.core.counters.last_error = f"video: {exc}"
-                return
             if not data:
                 self.core.counters.last_error = "video stream closed by the drone"
                 return
             silence_s = 0.0
-            receipt = self.now_ns()
-            garbage_before = parser.stats.garbage_bytes
-            for record in parser.feed(data):
-                if record.is_advertisement or not record.payload:
-                    continue
-                t = self.core.clock.drone_ms_to_bus_ns(record.header.timestamp_ms)
-                t_sample = (t if t is not None and t <= receipt else receipt) - latency_ns
-                self._pub_video.put(pave_to_message(record, max(t_sample, 0)))
-                with self._video_lock:
-                    self._video["records"] += 1
-            with self._video_lock:
-                self._video["garbage"] += parser.stats.garbage_bytes - garbage_before
+            self.handle_video_bytes(data, self.now_ns())
 
     def _status_loop(self) -> None:
         last_t = time.monotonic()
@@ -229,7 +346,7 @@ class LinkService:
                 video = dict(self._video)
             status = LinkStatus(
                 t_sample_ns=self.now_ns(),
-                drone_address=self.cfg.drone_address,
+                drone_address=self.transport.description,
                 connected=self.core.connected(self.now_ns()),
                 navdata_mode=self.core.navdata_mode,  # type: ignore[arg-type]
                 navdata_rate_hz=(c.navdata_packets - last_nav) / dt,
@@ -259,7 +376,7 @@ class LinkService:
     # --- operator requests ---------------------------------------------------------------------------------
     def _precheck(self, verb: str) -> OpsReply | None:
         if not self.core.connected(self.now_ns()):
-            return OpsReply(verb=verb, ok=False, message=f"no navdata from the drone at {self.cfg.drone_address}")  # type: ignore[arg-type]
+            return OpsReply(verb=verb, ok=False, message=f"no navdata from the drone at {self.transport.description}")  # type: ignore[arg-type]
         return None
 
     def _wait(self, verb: str, pred: Callable[[DroneSnapshot], bool], timeout_s: float, what: str) -> OpsReply:

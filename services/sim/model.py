@@ -1,9 +1,10 @@
 """`SimModel`: the simulator's `DroneModel` — firmware + physics + sensors (`SimDrone`) and the front camera
 (`Renderer`) behind the drone side of the wire protocol (`DroneWireServer`).
 
-Called by the wire server's threads with its lock held (see `services/sim/wire.py`): `advance(t)` steps the
-physics in fixed steps up to server time t (sim time == server time), writing every step to the optional ground
-truth sink (TUM trajectory file); the `on_*` methods hand parsed AT commands to the firmware (which applies them
+Called by the wire server's threads — or, in the mock link, by whoever drives the socket-free `DroneEndpoint` —
+with the endpoint's lock held (see `services/sim/wire.py`): `advance(t)` steps the physics in fixed steps up to
+server time t (sim time == server time), writing every step to the optional ground truth sink (TUM trajectory
+file); the `on_*` methods hand parsed AT commands to the firmware (which applies them
 after the command latency); `state_bits`/`option` build navdata from the latest `NavdataValues` (measured the
 navdata latency ago, as the real WiFi link delivers them); `prepare_frame(t)` captures the exposure's camera poses
 under the lock and returns a closure that renders outside it. The video latency is the wire server's

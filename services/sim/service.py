@@ -5,6 +5,10 @@ Threads: the wire server's own (navdata, AT, video, tcp; see wire.py); one `sim-
 captured at each camera exposure, and fires due scenario events; Zenoh's threads serve `ops/push`.
 Ground truth also goes, at every physics step, to a TUM trajectory file (`timestamp x y z qx qy qz qw`, the
 timestamp in bus-clock seconds). Nothing but evaluation and viewers may read it.
+
+`Simulator(opts, bus, wire=False)` builds the same drone behind a socket-free `DroneEndpoint` instead of the wire
+server, for the mock link (`services/link/mock.py`), which then drives it in process; `truth_tick()` is one pass of
+the truth thread, for a caller that steps time itself (lock-step).
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ import threading
 import time
 import tomllib
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
@@ -31,7 +36,7 @@ from services.sim.model import EXPOSURE_S, SimModel
 from services.sim.oracle import OracleVision
 from services.sim.renderer import Renderer
 from services.sim.scene import Scene, floor_functions, load_scene
-from services.sim.wire import DroneWireServer, NetworkConfig
+from services.sim.wire import DroneEndpoint, DroneWireServer, NetworkConfig
 from services.vision.camera import FovCamera
 
 log = logging.getLogger(__name__)
@@ -40,6 +45,7 @@ SERVICE_NAME = "sim"
 TRUTH_PERIOD_S = 0.01  # [s] sim/truth at 100 Hz (plus one message per camera exposure)
 PUSH_LIMIT_M = 2.0  # [m] largest push a request may ask for
 FRAME_PERIOD_S = 1.0 / 30.0  # [s] camera exposures when there is no video stream (oracle pose only)
+TUM_FLUSH_PERIOD_S = 0.5  # [s] of sim time: a reader of the running TUM file is at most this far behind
 
 
 class ScenarioError(ValueError):
@@ -120,11 +126,15 @@ class TumWriter:
         self._f: IO[str] = path.open("w", buffering=1 << 16)
         self._f.write("# dronestab sim ground truth: timestamp[s] x y z[m] qx qy qz qw (world z up, body pose)\n")
         self.t0_s = t0_wall_ns * 1e-9
+        self._flushed_t_s = 0.0
 
     def __call__(self, truth: Truth) -> None:
         x, y, z = truth.position_world
         w, qx, qy, qz = truth.q_world_body
         self._f.write(f"{self.t0_s + truth.t_s:.6f} {x:.6f} {y:.6f} {z:.6f} {qx:.7f} {qy:.7f} {qz:.7f} {w:.7f}\n")
+        if truth.t_s - self._flushed_t_s >= TUM_FLUSH_PERIOD_S:  # a 64 KiB buffer holds ~3.7 s of steps
+            self._f.flush()
+            self._flushed_t_s = truth.t_s
 
     def close(self) -> None:
         self._f.close()
@@ -148,9 +158,20 @@ class SimOptions:
 
 
 class Simulator:
-    """Builds and runs one simulated drone. `bus` is optional (None: wire protocol only, no sim/truth)."""
+    """Builds and runs one simulated drone. `bus` is optional (None: wire protocol only, no sim/truth).
 
-    def __init__(self, opts: SimOptions, bus: object | None = None) -> None:
+    `wire=False`: no sockets and no network effects beyond the SimDrone's own latencies; `endpoint` is then a
+    plain `DroneEndpoint` on `clock` (default time.monotonic) that the caller feeds and polls (`server` is None).
+    """
+
+    def __init__(
+        self,
+        opts: SimOptions,
+        bus: object | None = None,
+        *,
+        wire: bool = True,
+        clock: Callable[[], float] | None = None,
+    ) -> None:
         self.opts = opts
         self.scene = load_scene(opts.scene)
         self.events = deque(load_scenario(opts.scenario) if opts.scenario else [])
@@ -166,32 +187,49 @@ class Simulator:
         self.oracle = OracleVision(self.scene, seed=opts.seed) if opts.oracle_vision else None
         self._frames = 0
         self._next_exposure_s = 0.0
-        self.server = DroneWireServer(
-            self.model,
-            opts.address,
-            video=opts.video,
-            latency=NetworkConfig(
-                video_latency_s=cfg.latency.video_latency_s,
-                navdata_latency_s=opts.network_jitter_s,
-                navdata_jitter_s=opts.network_jitter_s,
-                navdata_loss=opts.navdata_loss,
-                at_latency_s=opts.network_jitter_s,
-                at_jitter_s=opts.network_jitter_s,
-                at_loss=opts.at_loss,
-            ),
-            seed=opts.seed,
-            drone_clock_start_s=self.drone.drone_time_s(),
-            default_config=self.drone.config_values(),
-            thread_prefix="sim",
+        self.network = NetworkConfig(
+            video_latency_s=cfg.latency.video_latency_s,
+            navdata_latency_s=opts.network_jitter_s,
+            navdata_jitter_s=opts.network_jitter_s,
+            navdata_loss=opts.navdata_loss,
+            at_latency_s=opts.network_jitter_s,
+            at_jitter_s=opts.network_jitter_s,
+            at_loss=opts.at_loss,
         )
+        self.server: DroneWireServer | None = None
+        if wire:
+            self.server = DroneWireServer(
+                self.model,
+                opts.address,
+                video=opts.video,
+                latency=self.network,
+                seed=opts.seed,
+                drone_clock_start_s=self.drone.drone_time_s(),
+                default_config=self.drone.config_values(),
+                thread_prefix="sim",
+            )
+            self.endpoint: DroneEndpoint = self.server
+        else:
+            self.endpoint = DroneEndpoint(
+                self.model,
+                video=opts.video,
+                drone_clock_start_s=self.drone.drone_time_s(),
+                default_config=self.drone.config_values(),
+                clock=clock or time.monotonic,
+            )
         self.bus = bus
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._tum: TumWriter | None = None
         self.t0_wall_ns = 0
 
-    def start(self) -> None:
-        self.server.start()
+    def start(self, truth_thread: bool = True) -> None:
+        """Start the drone (the wire server, or the endpoint's clock) and, unless `truth_thread` is False (the
+        caller then calls `truth_tick`), the truth thread."""
+        if self.server is not None:
+            self.server.start()
+        else:
+            self.endpoint.power_on()
         self.t0_wall_ns = time.time_ns()
         if self.opts.truth_file is not None:
             self._tum = TumWriter(self.opts.truth_file, self.t0_wall_ns)
@@ -203,20 +241,23 @@ class Simulator:
             self._truth_pub = self.bus.publisher("sim/truth", SimTruth)
             self._pose_pub = self.bus.publisher("vision/pose", VisionPose)
             self.bus.serve_ops("push", self._op_push)
-        self._thread = threading.Thread(target=self._truth_loop, name="sim-truth", daemon=True)
-        self._thread.start()
-        log.info("simulated AR.Drone 2 in %s on %s (seed %d)", self.scene.name, self.opts.address, self.opts.seed)
+        if truth_thread:
+            self._thread = threading.Thread(target=self._truth_loop, name="sim-truth", daemon=True)
+            self._thread.start()
+        where = self.opts.address if self.server is not None else "an in-process endpoint"
+        log.info("simulated AR.Drone 2 in %s on %s (seed %d)", self.scene.name, where, self.opts.seed)
 
     def stop(self) -> None:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
-        self.server.stop()
+        if self.server is not None:
+            self.server.stop()
         if self._tum is not None:
             self._tum.close()
 
     def push(self, dx: float, dy: float) -> None:
-        with self.server.locked() as t:
+        with self.endpoint.locked() as t:
             self.model.advance(t)
             self.drone.push(dx, dy)
 
@@ -239,32 +280,37 @@ class Simulator:
                 self.model.camera_frozen = ev.camera == "frozen"
             log.info("scenario event at %.2f s: %s", ev.t_s, ev)
 
+    def truth_tick(self) -> None:
+        """Advance the model to now, fire due scenario events, publish sim/truth (now and at each camera exposure
+        since the last tick) and the due oracle poses. The truth thread calls it every TRUTH_PERIOD_S."""
+        with self.endpoint.locked() as t:
+            self.model.advance(t)
+            self._fire_events(t)
+            truth = self.drone.truth()
+            if not self.opts.video and t >= self._next_exposure_s:
+                # No camera stream: still expose at 30 Hz for the oracle pose.
+                self._next_exposure_s = max(self._next_exposure_s + FRAME_PERIOD_S, t)
+                mid = EXPOSURE_S / 2
+                self._exposures.append((truth, self.drone.camera_pose(-mid), self.drone.t - mid))
+            exposures = list(self._exposures)
+            self._exposures.clear()
+            poses = []
+            if self.oracle is not None:
+                for _, T_cam, t_mid in exposures:
+                    self._frames += 1
+                    self.oracle.on_exposure(T_cam, t_mid, self.t0_wall_ns + round(t_mid * 1e9), self._frames)
+                poses = self.oracle.due(t)
+        if self.bus is not None:
+            self._truth_pub.put(truth_message(truth, self.t0_wall_ns))
+            for ex, _, _ in exposures:
+                self._truth_pub.put(truth_message(ex, self.t0_wall_ns, exposure=True))
+            for pose in poses:
+                self._pose_pub.put(pose)
+
     def _truth_loop(self) -> None:
         next_t = time.monotonic()
         while not self._stop.is_set():
-            with self.server.locked() as t:
-                self.model.advance(t)
-                self._fire_events(t)
-                truth = self.drone.truth()
-                if not self.opts.video and t >= self._next_exposure_s:
-                    # No camera stream: still expose at 30 Hz for the oracle pose.
-                    self._next_exposure_s = max(self._next_exposure_s + FRAME_PERIOD_S, t)
-                    mid = EXPOSURE_S / 2
-                    self._exposures.append((truth, self.drone.camera_pose(-mid), self.drone.t - mid))
-                exposures = list(self._exposures)
-                self._exposures.clear()
-                poses = []
-                if self.oracle is not None:
-                    for _, T_cam, t_mid in exposures:
-                        self._frames += 1
-                        self.oracle.on_exposure(T_cam, t_mid, self.t0_wall_ns + round(t_mid * 1e9), self._frames)
-                    poses = self.oracle.due(t)
-            if self.bus is not None:
-                self._truth_pub.put(truth_message(truth, self.t0_wall_ns))
-                for ex, _, _ in exposures:
-                    self._truth_pub.put(truth_message(ex, self.t0_wall_ns, exposure=True))
-                for pose in poses:
-                    self._pose_pub.put(pose)
+            self.truth_tick()
             next_t += TRUTH_PERIOD_S
             self._stop.wait(max(0.0, next_t - time.monotonic()))
 

@@ -8,7 +8,10 @@ limit, `\\r` / `\\n` / NUL separators, sequence rules with seq 0 or 1 starts and
 stream of genuine H.264 Baseline on 5555, the configuration dump on TCP 5559 after `AT*CTRL=n,4,0`, and a
 minimal FTP server on TCP 5551 serving `version.txt`. What the drone *does* — take-off, attitude, altitude,
 watchdogs, emergency, the sensors, the camera image — is the `DroneModel`'s: the scripted fake drone
-(`services/sim/scripted.py`) or the simulator's firmware + physics.
+(`services/sim/scripted.py`) or the simulator's firmware + physics. The protocol logic itself — parsing and
+applying AT datagrams, the CONFIG / ack / navdata-mode rules, building navdata packets from the model's options,
+camera frames to PaVE records — is the socket-free `DroneEndpoint`, which `DroneWireServer` extends with
+sockets and threads and the mock link (`services/link/mock.py`) calls in process.
 
 Network (`NetworkConfig`): each direction has a one-way latency, uniform jitter and a loss fraction, drawn from a
 seeded RNG and implemented with delay queues, so no thread ever sleeps on a packet: a navdata packet is built at
@@ -30,8 +33,9 @@ the `thread_prefix`):
 
 Threading contract of the model: every `DroneModel` call is made with the server's lock held (one lock for all
 threads), so the model needs no lock of its own, must not block, and must not call back into the server (the
-lock is not re-entrant). `t` is seconds since `start()` on the monotonic clock, never decreasing from one call
-to the next whatever thread makes it, and every batch of calls begins with `advance(t)` at that same t. The
+lock is not re-entrant). `t` is seconds since `start()` on the endpoint's clock (monotonic for the server), never
+decreasing from one call to the next whatever thread makes it, and every batch of calls begins with `advance(t)`
+at that same t. The
 navdata thread calls `state_bits` and `option`, the AT thread the `on_*` methods, the video thread `frame`,
 and any thread may call `advance` through `DroneWireServer.locked()` / `state`. `frame` holds the lock too:
 a renderer that takes r seconds delays the navdata and AT threads by up to r (encoding is outside the lock).
@@ -56,7 +60,7 @@ from dataclasses import dataclass
 from enum import Enum
 from fractions import Fraction
 from types import TracebackType
-from typing import Final, Protocol
+from typing import Final, NamedTuple, Protocol
 
 import av
 import numpy as np
@@ -633,43 +637,80 @@ def _is_loopback(address: str) -> bool:
             return False
 
 
-# --- the server ------------------------------------------------------------------------------------------------
+# --- the drone side without sockets ----------------------------------------------------------------------------
 
 
-class DroneWireServer:
-    """The drone side of the AR.Drone 2 wire protocol for one `DroneModel`. See the module docstring.
+class NavdataTick(NamedTuple):
+    """What one navdata period of `DroneEndpoint.build_navdata` produced."""
 
-    Ports given as 0 are picked by the OS at `start()`; the attributes `navdata_port`, `at_port`, `video_port`,
-    `control_port`, `ftp_port` then hold the bound ports. `video`, `control`, `ftp` turn the TCP services on
-    5555, 5559, 5551 off; FTP is only ever served on a loopback address. Bind each drone to its own address
-    (127.0.0.N) to run several at the standard ports. Use as a context manager or call `start()` / `stop()`.
+    mono: float  # [s] endpoint clock when built
+    packet: bytes | None  # None: no client has triggered yet, or navdata is paused
+    client: tuple[str, int] | None  # where it goes (the last trigger's source)
+    rate_hz: float  # [Hz] the packet rate of the current navdata mode
+
+
+class PaveVideoEncoder:
+    """Camera images -> PaVE records as the drone's video thread makes them: H.264 (`H264Encoder`), one record
+    per access unit, numbered from 1, stamped with the drone clock at exposure, with the firmware's running
+    stream byte position (which leaves the SPS/PPS bytes of IDR records out)."""
+
+    def __init__(self, fps: int, bit_rate: int, header_size: int = pave.PAVE_HEADER_SIZE_FIRMWARE) -> None:
+        self._h264 = H264Encoder(fps, bit_rate)
+        self.header_size = header_size
+        self.frame_index = 0
+        self.stream_position = 0
+
+    def encode(self, image: npt.NDArray[np.uint8], drone_time_s: float) -> list[tuple[bytes, bool]]:
+        """One image exposed at drone clock `drone_time_s` [s] -> [(PaVE record, is IDR)] (one with our x264)."""
+        timestamp_ms = int(drone_time_s * 1000.0) % PAVE_TIMESTAMP_WRAP
+        records = []
+        for unit, is_idr in self._h264.encode(image):
+            record = pave.build_record(
+                unit,
+                frame_type=pave.FrameType.IDR if is_idr else pave.FrameType.P,
+                frame_number=(self.frame_index + 1) & 0xFFFFFFFF,
+                timestamp_ms=timestamp_ms,
+                stream_byte_position=self.stream_position,
+                header_size=self.header_size,
+                encoded_height=VIDEO_ENCODED_HEIGHT,
+            )
+            header = pave.PaveHeader.unpack(record)
+            # Real firmware leaves the SPS/PPS bytes of IDR records out of the position.
+            self.stream_position += len(unit) - header.header1_size - header.header2_size
+            records.append((record, is_idr))
+        self.frame_index += 1
+        return records
+
+
+class DroneEndpoint:
+    """The drone's side of the protocol with no sockets: AT datagrams in (`receive_at`: parsing, the sequence
+    rule, CONFIG with navdata_demo / navdata_options and the ack bit, CTRL, the model's `on_*` calls), navdata
+    triggers in (`receive_trigger`), navdata packets out (`build_navdata`: bootstrap / demo / full, from the
+    model's options), camera frames out (`video_frame`: PaVE records). `DroneWireServer` puts it on sockets
+    and threads; the mock link (`services/link/mock.py`) calls it in process.
+
+    Time: `clock()` [s] is the endpoint's monotonic clock (time.monotonic by default; a stepped clock for
+    lock-step runs); model time t is `clock() - t_start`, never decreasing. All model calls are made with
+    the endpoint's lock held (see the module docstring's threading contract); `receive_*`, `build_navdata`,
+    `video_frame`, `locked`, `state` and the hooks may be called from any thread.
     """
 
     def __init__(
         self,
         model: DroneModel,
-        address: str = DEFAULT_ADDRESS,
         *,
-        navdata_port: int = NAVDATA_PORT,
-        at_port: int = AT_PORT,
-        video_port: int = VIDEO_PORT,
-        control_port: int = CONTROL_PORT,
-        ftp_port: int = FTP_PORT,
         video: bool = True,
-        control: bool = True,
-        ftp: bool = True,
+        control: bool = False,
         bootstrap_rate_hz: float = BOOTSTRAP_RATE_HZ,
         demo_rate_hz: float = DEMO_RATE_HZ,
         full_rate_hz: float = FULL_RATE_HZ,
         video_fps: int = VIDEO_FPS,
         video_bit_rate: int = VIDEO_BIT_RATE_BPS,
         video_header_size: int = pave.PAVE_HEADER_SIZE_FIRMWARE,
-        latency: NetworkConfig | None = None,
-        seed: int = 0,
         drone_clock_start_s: float = DRONE_CLOCK_START_S,
         default_config: Mapping[str, str] | None = None,
         firmware_version: str = FIRMWARE_VERSION,
-        thread_prefix: str = "wire",
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         if video_header_size not in (pave.PAVE_HEADER_SIZE_SDK, pave.PAVE_HEADER_SIZE_FIRMWARE):
             raise ValueError(f"video_header_size must be 64 or 68, got {video_header_size}")
@@ -678,17 +719,8 @@ class DroneWireServer:
             if not rate > 0:
                 raise ValueError(f"{name} must be > 0, got {rate}")
         self.model = model
-        self.address = address
-        self.navdata_port = navdata_port
-        self.at_port = at_port
-        self.video_port = video_port
-        self.control_port = control_port
-        self.ftp_port = ftp_port
-        self.video_enabled = video
-        self.control_enabled = control
-        self.ftp_enabled = ftp and _is_loopback(address)
-        if ftp and not self.ftp_enabled:
-            logger.warning("FTP is served on loopback addresses only: none on %s", address)
+        self.video_enabled = video  # sets the CAMERA state bit
+        self.control_enabled = control  # queue config dumps (AT*CTRL=4) for a control-port client
         # Rates may be changed while running (read once per period).
         self.bootstrap_rate_hz = bootstrap_rate_hz
         self.demo_rate_hz = demo_rate_hz
@@ -696,12 +728,9 @@ class DroneWireServer:
         self.video_fps = video_fps
         self.video_bit_rate = video_bit_rate
         self.video_header_size = video_header_size
-        self.latency = latency if latency is not None else NetworkConfig()
-        self.seed = seed
         self.drone_clock_start_s = drone_clock_start_s
         self.firmware_version = firmware_version
-        self.thread_prefix = thread_prefix
-        self.files: dict[str, bytes] = {"version.txt": f"{firmware_version}\n".encode("ascii")}  # FTP root
+        self.clock = clock
         self._default_config: dict[str, str] = {
             **DEFAULT_CONFIG,
             "general:num_version_soft": firmware_version,
@@ -710,7 +739,7 @@ class DroneWireServer:
             **(default_config or {}),
         }
         # Records for tests (append-only while running).
-        self.received: list[tuple[float, bytes]] = []  # (time.monotonic() when applied, raw AT datagram)
+        self.received: list[tuple[float, bytes]] = []  # (clock() when applied, raw AT datagram)
         self.commands: list[at.AtCommand] = []  # every parsed AT command, accepted or not
         self.applied: list[at.AtCommand] = []  # the commands whose sequence number was accepted
         self.malformed_commands = 0  # segments parse_at_datagram skipped, or commands with bad arguments
@@ -723,27 +752,12 @@ class DroneWireServer:
         self.comwdg_count = 0
         self.navdata_triggers: list[tuple[float, tuple[str, int], bytes]] = []  # (t, client address, datagram)
         self.navdata_client: tuple[str, int] | None = None  # where navdata goes (last trigger's source)
-        self.navdata_sent = 0  # packets sent (raw injections excluded)
-        self.navdata_lost = 0  # packets built but lost by the simulated network
-        self.at_lost = 0  # AT datagrams and triggers lost by the simulated network
         self.config_dump_requests = 0  # AT*CTRL=n,4,0 applied
-        self.config_dumps_sent = 0  # dumps queued to a connected control-port client
-        self.control_connections = 0  # TCP 5559 connections accepted
-        self.ftp_sessions = 0  # TCP 5551 connections accepted
         self.video_stats = VideoStats()
 
         self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._threads: list[threading.Thread] = []
-        self._nav_sock: socket.socket | None = None
-        self._at_sock: socket.socket | None = None
-        self._video_listener: socket.socket | None = None
-        self._control_listener: socket.socket | None = None
-        self._ftp_listener: socket.socket | None = None
-        self._video_requests: deque[tuple[str, bytes, threading.Event]] = deque()
         self._control_requests: deque[bytes] = deque()  # config dumps for the tcp thread (under the lock)
-        self._video_connected = False
-        self._t_start = time.monotonic()
+        self._t_start = clock()
         self._last_t = 0.0
         self._pause_until = 0.0
         self._current_config: dict[str, str] = dict(self._default_config)
@@ -759,134 +773,42 @@ class DroneWireServer:
         self._ack = False
         self._last_seq = SEQ_NONE_ACCEPTED
 
+    def _power_on_locked(self) -> None:
+        """Model time 0 is now; power-on protocol state."""
+        self._t_start = self.clock()
+        self._last_t = 0.0
+        self._pause_until = 0.0
+        self._reset_protocol_locked()
+
     def _now_locked(self) -> tuple[float, float]:
-        """(time.monotonic(), model time t [s] since start, never decreasing)."""
-        mono = time.monotonic()
+        """(clock(), model time t [s] since start, never decreasing)."""
+        mono = self.clock()
         t = max(self._last_t, mono - self._t_start)
         self._last_t = t
         return mono, t
 
-    # --- lifecycle -----------------------------------------------------------------------------------------------
-
-    def start(self) -> DroneWireServer:
-        """Bind the sockets, start the threads. Raises OSError if a port is taken (nothing is left open)."""
-        if self._threads:
-            raise RuntimeError("DroneWireServer already started")
-        self._stop.clear()
-        try:
-            self._nav_sock = self._udp(self.navdata_port)
-            self.navdata_port = self._nav_sock.getsockname()[1]
-            self._at_sock = self._udp(self.at_port)
-            self._at_sock.setblocking(False)  # drained in bursts by the AT thread
-            self.at_port = self._at_sock.getsockname()[1]
-            if self.video_enabled:
-                self._video_listener = self._tcp_listener(self.video_port)
-                self.video_port = self._video_listener.getsockname()[1]
-            if self.control_enabled:
-                self._control_listener = self._tcp_listener(self.control_port)
-                self.control_port = self._control_listener.getsockname()[1]
-            if self.ftp_enabled:
-                self._ftp_listener = self._tcp_listener(self.ftp_port)
-                self.ftp_port = self._ftp_listener.getsockname()[1]
-        except OSError:
-            self._close_sockets()
-            raise
+    def power_on(self) -> DroneEndpoint:
+        """Start the endpoint's time (t = 0 now) in the power-on protocol state (the wire server does this in
+        `start()`)."""
         with self._lock:
-            self._t_start = time.monotonic()
-            self._last_t = 0.0
-            self._pause_until = 0.0
-            self._reset_protocol_locked()
-        targets: list[tuple[str, Callable[[], None]]] = [("navdata", self._navdata_loop), ("at", self._at_loop)]
-        if self.video_enabled:
-            targets.append(("video", self._video_loop))
-        if self.control_enabled or self.ftp_enabled:
-            targets.append(("tcp", self._tcp_loop))
-        for name, target in targets:
-            thread = threading.Thread(target=self._guard(target), name=f"{self.thread_prefix}-{name}", daemon=True)
-            self._threads.append(thread)
-            thread.start()
-        logger.info(
-            "AR.Drone 2 wire server on %s: navdata udp %d, at udp %d, video tcp %s, control tcp %s, ftp tcp %s",
-            self.address, self.navdata_port, self.at_port, self.video_port if self.video_enabled else "off",
-            self.control_port if self.control_enabled else "off", self.ftp_port if self.ftp_enabled else "off",
-        )  # fmt: skip
+            self._power_on_locked()
         return self
-
-    def stop(self) -> None:
-        """Stop and join every thread, close every socket. Idempotent."""
-        self._stop.set()
-        for thread in self._threads:
-            thread.join(JOIN_TIMEOUT_S)
-            if thread.is_alive():
-                logger.error("thread %s did not stop within %.1f s", thread.name, JOIN_TIMEOUT_S)
-        self._threads.clear()
-        self._close_sockets()
-        while self._video_requests:  # wake anyone waiting on a hook
-            self._video_requests.popleft()[2].set()
-
-    def __enter__(self) -> DroneWireServer:
-        return self.start()
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.stop()
-
-    @property
-    def running(self) -> bool:
-        return any(thread.is_alive() for thread in self._threads)
-
-    def _udp(self, port: int) -> socket.socket:
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            sock.bind((self.address, port))
-        except OSError:
-            sock.close()
-            raise
-        return sock
-
-    def _tcp_listener(self, port: int) -> socket.socket:
-        listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        try:
-            listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            listener.bind((self.address, port))
-            listener.listen(TCP_BACKLOG)
-            listener.setblocking(False)
-        except OSError:
-            listener.close()
-            raise
-        return listener
-
-    def _close_sockets(self) -> None:
-        for sock in (self._nav_sock, self._at_sock, self._video_listener, self._control_listener, self._ftp_listener):
-            if sock is not None:
-                sock.close()
-        self._nav_sock = self._at_sock = self._video_listener = self._control_listener = self._ftp_listener = None
-
-    def _guard(self, target: Callable[[], None]) -> Callable[[], None]:
-        def run() -> None:
-            try:
-                target()
-            except Exception:
-                logger.exception("%s crashed", threading.current_thread().name)
-
-        return run
 
     # --- clocks and the model ------------------------------------------------------------------------------------
 
     @property
     def t_start(self) -> float:
-        """[s] time.monotonic() at `start()`: model time t is time.monotonic() - t_start."""
+        """[s] clock() at start: model time t is clock() - t_start."""
         return self._t_start
 
     def drone_time_s(self, now: float | None = None) -> float:
-        """[s] the drone clock (navdata time option and PaVE timestamps) at monotonic time `now`."""
-        return self.drone_clock_start_s + ((time.monotonic() if now is None else now) - self._t_start)
+        """[s] the drone clock (navdata time option and PaVE timestamps) at clock() time `now`."""
+        return self.drone_clock_start_s + ((self.clock() if now is None else now) - self._t_start)
 
     @contextlib.contextmanager
     def locked(self) -> Iterator[float]:
-        """Hold the server's lock with the model advanced to now; yields t. For reading or changing the model
-        from another thread consistently with the protocol threads (keep it short: they wait)."""
+        """Hold the lock with the model advanced to now; yields t. For reading or changing the model from
+        another thread consistently with the protocol threads (keep it short: they wait)."""
         with self._lock:
             _, t = self._now_locked()
             self.model.advance(t)
@@ -920,10 +842,6 @@ class DroneWireServer:
             return self._sequence
 
     @property
-    def video_client_connected(self) -> bool:
-        return self._video_connected
-
-    @property
     def configuration(self) -> dict[str, str]:
         """The drone's current configuration (defaults + every CONFIG received), as the 5559 dump lists it."""
         with self._lock:
@@ -935,22 +853,7 @@ class DroneWireServer:
         """Build no navdata for `seconds` (triggers are still recorded), e.g. to make a client re-trigger.
         Packets already in the simulated network still arrive."""
         with self._lock:
-            self._pause_until = time.monotonic() + seconds
-
-    def send_raw_navdata(self, data: bytes) -> bool:
-        """Send `data` now (no simulated latency or loss) as one datagram from the navdata port to the current
-        client (corrupt-packet tests). Returns False when no client has triggered yet or the send failed."""
-        with self._lock:
-            client = self.navdata_client
-        sock = self._nav_sock
-        if client is None or sock is None:
-            return False
-        try:
-            sock.sendto(bytes(data), client)
-        except OSError as exc:
-            logger.debug("raw navdata to %s failed: %s", client, exc)
-            return False
-        return True
+            self._pause_until = self.clock() + seconds
 
     def reset_sequence(self) -> None:
         """Simulate a reboot: navdata sequence back to 1, bootstrap mode, default navdata options, ack clear, AT
@@ -961,21 +864,6 @@ class DroneWireServer:
             self.model.advance(t)
             self._reset_protocol_locked()
             self.model.on_reboot(t)
-
-    def inject_video_garbage(self, data: bytes) -> bool:
-        """Write `data` into the video stream between two records. Returns False if no client is connected."""
-        return self._video_request("garbage", bytes(data))
-
-    def drop_video_client(self) -> bool:
-        """Close the video connection (the client sees EOF). Returns False if none was connected."""
-        return self._video_request("drop", b"")
-
-    def _video_request(self, kind: str, data: bytes) -> bool:
-        if not self.video_enabled or not self.running or not self._video_connected:
-            return False
-        done = threading.Event()
-        self._video_requests.append((kind, data, done))
-        return done.wait(HOOK_TIMEOUT_S)
 
     # --- state word ----------------------------------------------------------------------------------------------
 
@@ -994,33 +882,9 @@ class DroneWireServer:
 
     # --- AT commands ---------------------------------------------------------------------------------------------
 
-    def _at_loop(self) -> None:
-        sock = self._at_sock
-        assert sock is not None
-        latency = self.latency
-        channel = _Channel(latency.at_latency_s, latency.at_jitter_s, latency.at_loss, random.Random(f"{self.seed}:at"))
-        inbox: deque[tuple[float, bytes]] = deque()  # (due monotonic, datagram), in order
-        while not self._stop.is_set():
-            now = time.monotonic()
-            timeout = min(max(inbox[0][0] - now, 0.0), POLL_S) if inbox else POLL_S
-            readable, _, _ = select.select([sock], [], [], timeout)
-            for _ in range(AT_DRAIN_DATAGRAMS if readable else 0):  # drain bursts before the buffer overflows
-                try:
-                    data, _addr = sock.recvfrom(UDP_RECV_BYTES)
-                except BlockingIOError:
-                    break
-                except OSError as exc:
-                    logger.debug("AT recv: %s", exc)
-                    break
-                due = channel.admit(time.monotonic())
-                if due is None:
-                    self.at_lost += 1
-                else:
-                    inbox.append((due, data))
-            while inbox and inbox[0][0] <= time.monotonic():
-                self._on_at_datagram(inbox.popleft()[1])
-
-    def _on_at_datagram(self, data: bytes) -> None:
+    def receive_at(self, data: bytes) -> None:
+        """One AT datagram reaches the drone now: record it, feed the watchdog, parse, apply what the sequence
+        rule accepts."""
         with self._lock:
             mono, t = self._now_locked()
             model = self.model
@@ -1121,6 +985,335 @@ class DroneWireServer:
 
     # --- navdata -------------------------------------------------------------------------------------------------
 
+    def receive_trigger(self, source: tuple[str, int], data: bytes) -> None:
+        """A datagram reached the navdata port from `source` now: navdata goes there from the next packet."""
+        with self._lock:
+            self.navdata_triggers.append((self.clock(), source, data))
+            if source != self.navdata_client:
+                logger.info("navdata client %s:%d", *source)
+            self.navdata_client = source
+
+    def build_navdata(self) -> NavdataTick:
+        """Advance the model to now and build the packet of this navdata period (if there is a client and navdata
+        is not paused); the caller schedules the next period at `rate_hz`."""
+        with self._lock:
+            mono, t = self._now_locked()
+            self.model.advance(t)
+            rate = {
+                NavdataMode.BOOTSTRAP: self.bootstrap_rate_hz,
+                NavdataMode.DEMO: self.demo_rate_hz,
+                NavdataMode.FULL: self.full_rate_hz,
+            }[self._mode]
+            client = self.navdata_client
+            packet = self._build_packet_locked(t) if client is not None and mono >= self._pause_until else None
+        return NavdataTick(mono, packet, client, rate)
+
+    def _build_packet_locked(self, t: float) -> bytes:
+        word = int(self._state_locked(t))
+        sequence = self._sequence
+        self._sequence = (self._sequence + 1) & 0xFFFFFFFF
+        if self._mode == NavdataMode.BOOTSTRAP:
+            return navdata.build_bootstrap_packet(word, sequence)
+        if self._mode == NavdataMode.FULL:
+            tags: Sequence[int] = FULL_MODE_TAGS
+        else:
+            mask = self._navdata_options | (1 << OptionTag.DEMO)
+            tags = [tag for tag in FULL_MODE_TAGS if mask & (1 << tag)]
+        options = [self._option_locked(tag, t) for tag in tags]
+        return navdata.build_packet(word, sequence, VISION_DEFINED, options)
+
+    def _option_locked(self, tag: int, t: float) -> bytes:
+        data = self.model.option(tag, t)
+        if data is not None:
+            return data
+        if tag == OptionTag.TIME:
+            return time_option(self.drone_clock_start_s + t)
+        return ZERO_OPTIONS[tag]
+
+    # --- video ---------------------------------------------------------------------------------------------------
+
+    def video_encoder(self) -> PaveVideoEncoder:
+        """A fresh encoder with this drone's video settings (one per stream, kept across clients)."""
+        return PaveVideoEncoder(self.video_fps, self.video_bit_rate, self.video_header_size)
+
+    def video_frame(self, encoder: PaveVideoEncoder) -> tuple[float, list[tuple[bytes, bool]]]:
+        """Expose one camera frame now: advance the model, capture under the lock, render outside it (models with
+        `prepare_frame`), encode. Returns (exposure on clock() [s], [(PaVE record, is IDR)]), stamped with the
+        drone clock at exposure; the caller delivers the records `video_latency_s` later."""
+        t0 = time.perf_counter()
+        prepare = getattr(self.model, "prepare_frame", None)
+        with self._lock:
+            exposure, t = self._now_locked()
+            self.model.advance(t)
+            if prepare is None:
+                image = self.model.frame(t)
+            else:
+                render = prepare(t)  # under the lock: capture the camera pose(s) only
+        if prepare is not None:
+            image = render()  # outside the lock: rendering never delays navdata or AT commands
+        records = encoder.encode(image, self.drone_clock_start_s + t)
+        elapsed = time.perf_counter() - t0
+        self.video_stats.frames_encoded += 1
+        self.video_stats.encode_s_total += elapsed
+        self.video_stats.encode_s_max = max(self.video_stats.encode_s_max, elapsed)
+        return exposure, records
+
+
+# --- the server ------------------------------------------------------------------------------------------------
+
+
+class DroneWireServer(DroneEndpoint):
+    """The drone side of the AR.Drone 2 wire protocol for one `DroneModel`: a `DroneEndpoint` on sockets and
+    threads (see the module docstring).
+
+    Ports given as 0 are picked by the OS at `start()`; the attributes `navdata_port`, `at_port`, `video_port`,
+    `control_port`, `ftp_port` then hold the bound ports. `video`, `control`, `ftp` turn the TCP services on
+    5555, 5559, 5551 off; FTP is only ever served on a loopback address. Bind each drone to its own address
+    (127.0.0.N) to run several at the standard ports. Use as a context manager or call `start()` / `stop()`.
+    The endpoint clock is time.monotonic (the threads schedule on it).
+    """
+
+    def __init__(
+        self,
+        model: DroneModel,
+        address: str = DEFAULT_ADDRESS,
+        *,
+        navdata_port: int = NAVDATA_PORT,
+        at_port: int = AT_PORT,
+        video_port: int = VIDEO_PORT,
+        control_port: int = CONTROL_PORT,
+        ftp_port: int = FTP_PORT,
+        video: bool = True,
+        control: bool = True,
+        ftp: bool = True,
+        bootstrap_rate_hz: float = BOOTSTRAP_RATE_HZ,
+        demo_rate_hz: float = DEMO_RATE_HZ,
+        full_rate_hz: float = FULL_RATE_HZ,
+        video_fps: int = VIDEO_FPS,
+        video_bit_rate: int = VIDEO_BIT_RATE_BPS,
+        video_header_size: int = pave.PAVE_HEADER_SIZE_FIRMWARE,
+        latency: NetworkConfig | None = None,
+        seed: int = 0,
+        drone_clock_start_s: float = DRONE_CLOCK_START_S,
+        default_config: Mapping[str, str] | None = None,
+        firmware_version: str = FIRMWARE_VERSION,
+        thread_prefix: str = "wire",
+    ) -> None:
+        super().__init__(
+            model,
+            video=video,
+            control=control,
+            bootstrap_rate_hz=bootstrap_rate_hz,
+            demo_rate_hz=demo_rate_hz,
+            full_rate_hz=full_rate_hz,
+            video_fps=video_fps,
+            video_bit_rate=video_bit_rate,
+            video_header_size=video_header_size,
+            drone_clock_start_s=drone_clock_start_s,
+            default_config=default_config,
+            firmware_version=firmware_version,
+            clock=time.monotonic,
+        )
+        self.address = address
+        self.navdata_port = navdata_port
+        self.at_port = at_port
+        self.video_port = video_port
+        self.control_port = control_port
+        self.ftp_port = ftp_port
+        self.ftp_enabled = ftp and _is_loopback(address)
+        if ftp and not self.ftp_enabled:
+            logger.warning("FTP is served on loopback addresses only: none on %s", address)
+        self.latency = latency if latency is not None else NetworkConfig()
+        self.seed = seed
+        self.thread_prefix = thread_prefix
+        self.files: dict[str, bytes] = {"version.txt": f"{firmware_version}\n".encode("ascii")}  # FTP root
+        self.navdata_sent = 0  # packets sent (raw injections excluded)
+        self.navdata_lost = 0  # packets built but lost by the simulated network
+        self.at_lost = 0  # AT datagrams and triggers lost by the simulated network
+        self.config_dumps_sent = 0  # dumps queued to a connected control-port client
+        self.control_connections = 0  # TCP 5559 connections accepted
+        self.ftp_sessions = 0  # TCP 5551 connections accepted
+
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._nav_sock: socket.socket | None = None
+        self._at_sock: socket.socket | None = None
+        self._video_listener: socket.socket | None = None
+        self._control_listener: socket.socket | None = None
+        self._ftp_listener: socket.socket | None = None
+        self._video_requests: deque[tuple[str, bytes, threading.Event]] = deque()
+        self._video_connected = False
+
+    # --- lifecycle -----------------------------------------------------------------------------------------------
+
+    def start(self) -> DroneWireServer:
+        """Bind the sockets, start the threads. Raises OSError if a port is taken (nothing is left open)."""
+        if self._threads:
+            raise RuntimeError("DroneWireServer already started")
+        self._stop.clear()
+        try:
+            self._nav_sock = self._udp(self.navdata_port)
+            self.navdata_port = self._nav_sock.getsockname()[1]
+            self._at_sock = self._udp(self.at_port)
+            self._at_sock.setblocking(False)  # drained in bursts by the AT thread
+            self.at_port = self._at_sock.getsockname()[1]
+            if self.video_enabled:
+                self._video_listener = self._tcp_listener(self.video_port)
+                self.video_port = self._video_listener.getsockname()[1]
+            if self.control_enabled:
+                self._control_listener = self._tcp_listener(self.control_port)
+                self.control_port = self._control_listener.getsockname()[1]
+            if self.ftp_enabled:
+                self._ftp_listener = self._tcp_listener(self.ftp_port)
+                self.ftp_port = self._ftp_listener.getsockname()[1]
+        except OSError:
+            self._close_sockets()
+            raise
+        self.power_on()
+        targets: list[tuple[str, Callable[[], None]]] = [("navdata", self._navdata_loop), ("at", self._at_loop)]
+        if self.video_enabled:
+            targets.append(("video", self._video_loop))
+        if self.control_enabled or self.ftp_enabled:
+            targets.append(("tcp", self._tcp_loop))
+        for name, target in targets:
+            thread = threading.Thread(target=self._guard(target), name=f"{self.thread_prefix}-{name}", daemon=True)
+            self._threads.append(thread)
+            thread.start()
+        logger.info(
+            "AR.Drone 2 wire server on %s: navdata udp %d, at udp %d, video tcp %s, control tcp %s, ftp tcp %s",
+            self.address, self.navdata_port, self.at_port, self.video_port if self.video_enabled else "off",
+            self.control_port if self.control_enabled else "off", self.ftp_port if self.ftp_enabled else "off",
+        )  # fmt: skip
+        return self
+
+    def stop(self) -> None:
+        """Stop and join every thread, close every socket. Idempotent."""
+        self._stop.set()
+        for thread in self._threads:
+            thread.join(JOIN_TIMEOUT_S)
+            if thread.is_alive():
+                logger.error("thread %s did not stop within %.1f s", thread.name, JOIN_TIMEOUT_S)
+        self._threads.clear()
+        self._close_sockets()
+        while self._video_requests:  # wake anyone waiting on a hook
+            self._video_requests.popleft()[2].set()
+
+    def __enter__(self) -> DroneWireServer:
+        return self.start()
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.stop()
+
+    @property
+    def running(self) -> bool:
+        return any(thread.is_alive() for thread in self._threads)
+
+    def _udp(self, port: int) -> socket.socket:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.bind((self.address, port))
+        except OSError:
+            sock.close()
+            raise
+        return sock
+
+    def _tcp_listener(self, port: int) -> socket.socket:
+        listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        try:
+            listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            listener.bind((self.address, port))
+            listener.listen(TCP_BACKLOG)
+            listener.setblocking(False)
+        except OSError:
+            listener.close()
+            raise
+        return listener
+
+    def _close_sockets(self) -> None:
+        for sock in (self._nav_sock, self._at_sock, self._video_listener, self._control_listener, self._ftp_listener):
+            if sock is not None:
+                sock.close()
+        self._nav_sock = self._at_sock = self._video_listener = self._control_listener = self._ftp_listener = None
+
+    def _guard(self, target: Callable[[], None]) -> Callable[[], None]:
+        def run() -> None:
+            try:
+                target()
+            except Exception:
+                logger.exception("%s crashed", threading.current_thread().name)
+
+        return run
+
+    # --- read-only views -----------------------------------------------------------------------------------------
+
+    @property
+    def video_client_connected(self) -> bool:
+        return self._video_connected
+
+    # --- fault hooks ---------------------------------------------------------------------------------------------
+
+    def send_raw_navdata(self, data: bytes) -> bool:
+        """Send `data` now (no simulated latency or loss) as one datagram from the navdata port to the current
+        client (corrupt-packet tests). Returns False when no client has triggered yet or the send failed."""
+        with self._lock:
+            client = self.navdata_client
+        sock = self._nav_sock
+        if client is None or sock is None:
+            return False
+        try:
+            sock.sendto(bytes(data), client)
+        except OSError as exc:
+            logger.debug("raw navdata to %s failed: %s", client, exc)
+            return False
+        return True
+
+    def inject_video_garbage(self, data: bytes) -> bool:
+        """Write `data` into the video stream between two records. Returns False if no client is connected."""
+        return self._video_request("garbage", bytes(data))
+
+    def drop_video_client(self) -> bool:
+        """Close the video connection (the client sees EOF). Returns False if none was connected."""
+        return self._video_request("drop", b"")
+
+    def _video_request(self, kind: str, data: bytes) -> bool:
+        if not self.video_enabled or not self.running or not self._video_connected:
+            return False
+        done = threading.Event()
+        self._video_requests.append((kind, data, done))
+        return done.wait(HOOK_TIMEOUT_S)
+
+    # --- AT commands ---------------------------------------------------------------------------------------------
+
+    def _at_loop(self) -> None:
+        sock = self._at_sock
+        assert sock is not None
+        latency = self.latency
+        channel = _Channel(latency.at_latency_s, latency.at_jitter_s, latency.at_loss, random.Random(f"{self.seed}:at"))
+        inbox: deque[tuple[float, bytes]] = deque()  # (due monotonic, datagram), in order
+        while not self._stop.is_set():
+            now = time.monotonic()
+            timeout = min(max(inbox[0][0] - now, 0.0), POLL_S) if inbox else POLL_S
+            readable, _, _ = select.select([sock], [], [], timeout)
+            for _ in range(AT_DRAIN_DATAGRAMS if readable else 0):  # drain bursts before the buffer overflows
+                try:
+                    data, _addr = sock.recvfrom(UDP_RECV_BYTES)
+                except BlockingIOError:
+                    break
+                except OSError as exc:
+                    logger.debug("AT recv: %s", exc)
+                    break
+                due = channel.admit(time.monotonic())
+                if due is None:
+                    self.at_lost += 1
+                else:
+                    inbox.append((due, data))
+            while inbox and inbox[0][0] <= time.monotonic():
+                self.receive_at(inbox.popleft()[1])
+
+    # --- navdata -------------------------------------------------------------------------------------------------
+
     def _navdata_loop(self) -> None:
         sock = self._nav_sock
         assert sock is not None
@@ -1154,35 +1347,19 @@ class DroneWireServer:
                         triggers.append((due, (str(addr[0]), int(addr[1])), data))
             while triggers and triggers[0][0] <= time.monotonic():
                 _, source, data = triggers.popleft()
-                with self._lock:
-                    self.navdata_triggers.append((time.monotonic(), source, data))
-                    if source != self.navdata_client:
-                        logger.info("navdata client %s:%d", *source)
-                    self.navdata_client = source
+                self.receive_trigger(source, data)
             now = time.monotonic()
             if now >= next_build:
-                packet: bytes | None = None
-                client: tuple[str, int] | None
-                with self._lock:
-                    mono, t = self._now_locked()
-                    self.model.advance(t)
-                    rate = {
-                        NavdataMode.BOOTSTRAP: self.bootstrap_rate_hz,
-                        NavdataMode.DEMO: self.demo_rate_hz,
-                        NavdataMode.FULL: self.full_rate_hz,
-                    }[self._mode]
-                    client = self.navdata_client
-                    if client is not None and mono >= self._pause_until:
-                        packet = self._build_packet_locked(t)
-                if packet is not None and client is not None:
-                    due = downlink.admit(mono)
+                tick = self.build_navdata()
+                if tick.packet is not None and tick.client is not None:
+                    due = downlink.admit(tick.mono)
                     if due is None:
                         self.navdata_lost += 1
                     else:
-                        outbox.append((due, packet, client))
-                next_build += 1.0 / rate
+                        outbox.append((due, tick.packet, tick.client))
+                next_build += 1.0 / tick.rate_hz
                 if next_build < now:  # late (or the mode changed): no burst to catch up
-                    next_build = now + 1.0 / rate
+                    next_build = now + 1.0 / tick.rate_hz
             while outbox and outbox[0][0] <= time.monotonic():
                 _, packet_out, to = outbox.popleft()
                 try:
@@ -1191,42 +1368,18 @@ class DroneWireServer:
                 except OSError as exc:
                     logger.debug("navdata send to %s: %s", to, exc)
 
-    def _build_packet_locked(self, t: float) -> bytes:
-        word = int(self._state_locked(t))
-        sequence = self._sequence
-        self._sequence = (self._sequence + 1) & 0xFFFFFFFF
-        if self._mode == NavdataMode.BOOTSTRAP:
-            return navdata.build_bootstrap_packet(word, sequence)
-        if self._mode == NavdataMode.FULL:
-            tags: Sequence[int] = FULL_MODE_TAGS
-        else:
-            mask = self._navdata_options | (1 << OptionTag.DEMO)
-            tags = [tag for tag in FULL_MODE_TAGS if mask & (1 << tag)]
-        options = [self._option_locked(tag, t) for tag in tags]
-        return navdata.build_packet(word, sequence, VISION_DEFINED, options)
-
-    def _option_locked(self, tag: int, t: float) -> bytes:
-        data = self.model.option(tag, t)
-        if data is not None:
-            return data
-        if tag == OptionTag.TIME:
-            return time_option(self.drone_clock_start_s + t)
-        return ZERO_OPTIONS[tag]
-
     # --- video ---------------------------------------------------------------------------------------------------
 
     def _video_loop(self) -> None:
         listener = self._video_listener
         assert listener is not None
-        encoder = H264Encoder(self.video_fps, self.video_bit_rate)
+        encoder = self.video_encoder()
         period = 1.0 / self.video_fps
         delay = self.latency.video_latency_s
         client: socket.socket | None = None
         pending = bytearray()
         outbox: deque[tuple[float, bytes, bool]] = deque()  # (due monotonic, PaVE record, is IDR): encoded
         await_idr = False  # after a dropped record, P frames would not decode: wait for the next IDR
-        frame_index = 0
-        stream_position = 0
         next_frame = time.monotonic()
 
         def close_client() -> None:
@@ -1312,38 +1465,9 @@ class DroneWireServer:
                 next_frame += period
                 if next_frame < now:  # fell behind: skip frame slots rather than burst
                     next_frame = now + period
-                t0 = time.perf_counter()
-                prepare = getattr(self.model, "prepare_frame", None)
-                with self._lock:
-                    exposure, t = self._now_locked()
-                    self.model.advance(t)
-                    if prepare is None:
-                        image = self.model.frame(t)
-                    else:
-                        render = prepare(t)  # under the lock: capture the camera pose(s) only
-                if prepare is not None:
-                    image = render()  # outside the lock: rendering never delays navdata or AT commands
-                units = encoder.encode(image)
-                elapsed = time.perf_counter() - t0
-                self.video_stats.frames_encoded += 1
-                self.video_stats.encode_s_total += elapsed
-                self.video_stats.encode_s_max = max(self.video_stats.encode_s_max, elapsed)
-                timestamp_ms = int((self.drone_clock_start_s + t) * 1000.0) % PAVE_TIMESTAMP_WRAP
-                for unit, is_idr in units:
-                    record = pave.build_record(
-                        unit,
-                        frame_type=pave.FrameType.IDR if is_idr else pave.FrameType.P,
-                        frame_number=(frame_index + 1) & 0xFFFFFFFF,
-                        timestamp_ms=timestamp_ms,
-                        stream_byte_position=stream_position,
-                        header_size=self.video_header_size,
-                        encoded_height=VIDEO_ENCODED_HEIGHT,
-                    )
-                    header = pave.PaveHeader.unpack(record)
-                    # Real firmware leaves the SPS/PPS bytes of IDR records out of the position.
-                    stream_position += len(unit) - header.header1_size - header.header2_size
+                exposure, records = self.video_frame(encoder)
+                for record, is_idr in records:
                     outbox.append((exposure + delay, record, is_idr))
-                frame_index += 1
                 release_due()
         finally:
             close_client()
@@ -1422,10 +1546,14 @@ __all__ = [
     "SERVER_STATE_BITS",
     "VIDEO_PORT",
     "ZERO_OPTIONS",
+    "DroneEndpoint",
     "DroneModel",
     "DroneWireServer",
+    "H264Encoder",
     "NavdataMode",
+    "NavdataTick",
     "NetworkConfig",
+    "PaveVideoEncoder",
     "Pcmd",
     "VideoStats",
     "time_option",
