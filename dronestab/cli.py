@@ -280,6 +280,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from dronestab.bench import sim as sim_bench
 
         return int(sim_bench.main(argv))
+    if args.what == "fusion":
+        from services.fusion import bench as fusion_bench
+
+        return int(fusion_bench.main(argv))
     raise SystemExit(f"unknown benchmark {args.what}")
 
 
@@ -481,7 +485,7 @@ def build_parser() -> argparse.ArgumentParser:
     exp.set_defaults(func=cmd_schemas_export)
 
     bench = sub.add_parser("bench", help="benchmarks (print a table, write JSON)")
-    bench.add_argument("what", choices=("link", "sim"))
+    bench.add_argument("what", choices=("link", "sim", "fusion"))
     bench.add_argument("--quick", action="store_true", help="fewer repetitions")
     bench.add_argument("--json", type=Path, help="where to write the JSON results")
     bench.set_defaults(func=cmd_bench)
