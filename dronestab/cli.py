@@ -127,6 +127,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         navdata_loss=args.navdata_loss,
         at_loss=args.at_loss,
         oracle_vision=args.oracle_vision,
+        battery_pct=args.battery,
     )
     stop = _stop_event()
     with Bus.open(_bus_options(args), args.drone_id, SERVICE_NAME) as bus:  # type: ignore[arg-type]
@@ -387,6 +388,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--jitter-ms", type=float, default=0.0, help="[ms] extra random network delay, mean (0-500)")
     sim.add_argument("--navdata-loss", type=float, default=0.0, help="fraction of navdata packets lost (0-1)")
     sim.add_argument("--at-loss", type=float, default=0.0, help="fraction of AT datagrams lost (0-1)")
+    sim.add_argument("--battery", type=float, metavar="PCT", help="[%%] battery charge at boot (default full)")
     sim.add_argument(
         "--oracle-vision",
         action="store_true",

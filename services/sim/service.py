@@ -13,6 +13,7 @@ the truth thread, for a caller that steps time itself (lock-step).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -154,6 +155,7 @@ class SimOptions:
     network_jitter_s: float = 0.0  # [s] 0-0.5
     navdata_loss: float = 0.0  # [-] 0-1 fraction of navdata packets lost
     at_loss: float = 0.0  # [-] 0-1 fraction of AT datagrams lost
+    battery_pct: float | None = None  # [%] 0-100: charge at boot (None: the firmware default, full)
     oracle_vision: bool = False  # publish a stand-in vision/pose from ground truth (source "oracle")
 
 
@@ -176,6 +178,10 @@ class Simulator:
         self.scene = load_scene(opts.scene)
         self.events = deque(load_scenario(opts.scenario) if opts.scenario else [])
         cfg = SimConfig()
+        if opts.battery_pct is not None:
+            cfg = dataclasses.replace(
+                cfg, firmware=dataclasses.replace(cfg.firmware, initial_battery_percent=opts.battery_pct)
+            )
         x0, y0, _ = self.scene.start_position_m
         floor, floor_texture = floor_functions(self.scene)
         self.drone = SimDrone(cfg, wind_config(self.scene, opts.wind_mean_mps), opts.seed, floor, floor_texture,

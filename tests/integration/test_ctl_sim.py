@@ -1,0 +1,60 @@
+"""`dronestab ctl` verbs against the simulator (+ link + control processes), including the refusals: take-off
+with the battery too low, goto while landed, a push too large, an unknown drone id."""
+
+from __future__ import annotations
+
+import os
+import random
+import re
+import signal
+import subprocess
+import sys
+
+import pytest
+
+from dronestab.cli import main as cli_main
+from schemas import Navdata
+from tests.integration.conftest import wait_until
+
+pytestmark = pytest.mark.integration
+
+
+def test_ctl_verbs_and_refusals_against_the_simulator(router_endpoint, bus_factory, capsys) -> None:
+    address = f"127.0.0.{random.randint(20, 250)}"
+    env = {**os.environ, "RUST_LOG": "error"}
+    ep = ["--connect", router_endpoint]
+    procs = [
+        subprocess.Popen([sys.executable, "-m", "dronestab", "sim", "--address", address, "--no-video",
+                          "--battery", "12", *ep], env=env),
+        subprocess.Popen([sys.executable, "-m", "dronestab", "link", "--drone", address, "--no-video", *ep], env=env),
+        subprocess.Popen([sys.executable, "-m", "dronestab", "control", *ep], env=env),
+    ]  # fmt: skip
+    bus = bus_factory("tester")
+    try:
+        for service in ("sim", "link", "control"):
+            assert bus.wait_alive(service, 30), service
+        nav = bus.subscribe_latest("link/navdata", Navdata)
+        wait_until(lambda: (m := nav.get()) is not None and m.ctrl_state_name == "LANDED", 30, "landed navdata")
+        assert cli_main(["ctl", "status", *ep]) == 0
+        assert re.search(r"LANDED, battery 1[0-2] %", capsys.readouterr().out)
+        assert cli_main(["ctl", "takeoff", *ep]) == 1
+        assert re.search(r"battery 1[0-2] % is below the take-off minimum 20 %", capsys.readouterr().out)
+        assert cli_main(["ctl", "goto", "1", "0", "1", "0", *ep]) == 1
+        assert (
+            "not flying" in capsys.readouterr().out
+        )  # before the map: test_control_controller.py
+        assert cli_main(["ctl", "trim", *ep]) == 0
+        assert cli_main(["ctl", "push", "0.1", "0", *ep]) == 0
+        assert "pushed the drone" in capsys.readouterr().out
+        assert cli_main(["ctl", "push", "5", "0", *ep]) == 1
+        assert cli_main(["ctl", "land", *ep, "--drone-id", "nobody"]) == 1
+        assert "no dronestab service is alive for drone 'nobody'" in capsys.readouterr().out
+    finally:
+        for p in procs:
+            p.send_signal(signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
