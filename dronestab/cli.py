@@ -197,6 +197,9 @@ def cmd_up(args: argparse.Namespace) -> int:
     else:
         address = args.drone
     specs.append(ServiceSpec("link", dronestab_argv("link", "--drone", address)))
+    if not args.fake_drone:
+        specs.append(ServiceSpec("fusion", dronestab_argv("fusion")))
+        specs.append(ServiceSpec("control", dronestab_argv("control")))
     if args.record:
         specs.append(ServiceSpec("viewer", dronestab_argv("view", "--save", str(args.record))))
     if args.mcap:
