@@ -40,9 +40,7 @@ def test_ctl_verbs_and_refusals_against_the_simulator(router_endpoint, bus_facto
         assert cli_main(["ctl", "takeoff", *ep]) == 1
         assert re.search(r"battery 1[0-2] % is below the take-off minimum 20 %", capsys.readouterr().out)
         assert cli_main(["ctl", "goto", "1", "0", "1", "0", *ep]) == 1
-        assert (
-            "not flying" in capsys.readouterr().out
-        )  # before the map: test_control_controller.py
+        assert "not flying" in capsys.readouterr().out  # before the map: test_control_controller.py
         assert cli_main(["ctl", "trim", *ep]) == 0
         assert cli_main(["ctl", "push", "0.1", "0", *ep]) == 0
         assert "pushed the drone" in capsys.readouterr().out
