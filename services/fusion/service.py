@@ -19,6 +19,7 @@ import time
 from collections.abc import Callable
 from typing import Final
 
+from dronestab.runner import run_until_stopped
 from schemas import topics
 from schemas.base import Message
 from schemas.control_command import ControlCommand
@@ -117,15 +118,4 @@ def run_fusion(
 ) -> int:
     """Run until `stop` is set, the duration ends, or the worker dies; 0 on a clean stop."""
     svc = FusionService(cfg, bus)
-    svc.start()
-    deadline = None if duration_s is None else time.monotonic() + duration_s
-    stop = stop or threading.Event()
-    try:
-        while not stop.is_set() and not svc.stopped.is_set():
-            if deadline is not None and time.monotonic() >= deadline:
-                break
-            stop.wait(0.2)
-    finally:
-        died = svc.stopped.is_set()
-        svc.stop()
-    return 1 if died else 0
+    return run_until_stopped(svc, duration_s, stop)

@@ -28,6 +28,7 @@ import time
 from collections.abc import Callable
 from typing import Protocol
 
+from dronestab.runner import run_until_stopped
 from schemas.control_command import ControlCommand
 from schemas.link_status import LinkStatus
 from schemas.navdata import Navdata
@@ -469,15 +470,4 @@ class LinkService:
 def run_link(cfg: LinkConfig, bus: object, duration_s: float | None = None, stop: threading.Event | None = None) -> int:
     """Run the link until `stop` is set, the duration ends, or a thread dies; 0 on a clean stop."""
     svc = LinkService(cfg, bus)
-    svc.start()
-    deadline = None if duration_s is None else time.monotonic() + duration_s
-    stop = stop or threading.Event()
-    try:
-        while not stop.is_set() and not svc.stopped.is_set():
-            if deadline is not None and time.monotonic() >= deadline:
-                break
-            stop.wait(0.2)
-    finally:
-        died = svc.stopped.is_set()
-        svc.stop()
-    return 1 if died else 0
+    return run_until_stopped(svc, duration_s, stop)
