@@ -221,7 +221,7 @@ def run_demo(
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     _say(
         f"navdata messages {len(navs)}, video frames {frames} (mp4: {mp4.frames_written}), "
-        f"PCMD motion/hover {summary['pcmd_motion']}/{summary['pcmd_hover']}, link exit {link_rc}"
+        f"ground-truth messages {len(truths)}, link exit {link_rc}"
     )
     written = ["video.mp4", "navdata.jsonl", "status.jsonl", "summary.json"]
     if scene is not None:
