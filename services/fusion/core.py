@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dronestab.rotations import rot_z
 from schemas.control_command import ControlCommand
 from schemas.fusion_state import FusionState
 from schemas.geometry import STATE_DIM, Quat, StateVector
@@ -31,7 +32,7 @@ from schemas.vision_pose import VisionPose
 from services.fusion import model as m
 from services.fusion.buffer import CommandBuffer, DelayedFusion, predict_mean
 from services.fusion.config import FusionConfig
-from services.fusion.ekf import FusionFilter, NavSample, VisionSample, camera_mount, rot_z
+from services.fusion.ekf import FusionFilter, NavSample, VisionSample, camera_mount
 from services.fusion.model import Array, Command
 from services.fusion.scale import ScaleEstimator
 
@@ -124,6 +125,17 @@ class FusionCore:
         self.restarts = 0  # filter restarts after a numerical failure
 
     # --- inputs -----------------------------------------------------------------------------------------------
+    def on_message(self, msg: Navdata | VisionPose | ControlCommand, receipt_ns: int | None = None) -> None:
+        """Hand any input message to its handler (the service's worker and the replay tools use this)."""
+        if isinstance(msg, Navdata):
+            self.on_navdata(msg, receipt_ns)
+        elif isinstance(msg, VisionPose):
+            self.on_vision(msg, receipt_ns)
+        elif isinstance(msg, ControlCommand):
+            self.on_command(msg)
+        else:
+            raise TypeError(f"fusion takes Navdata, VisionPose or ControlCommand, not {type(msg).__name__}")
+
     def on_command(self, msg: ControlCommand) -> None:
         """A command sent to the drone (control/command): in force from t_sample + control delay for ttl_ms."""
         self.commands.add(msg.t_sample_ns, msg.ttl_ms * 1_000_000, command_sample(msg))

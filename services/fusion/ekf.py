@@ -38,9 +38,10 @@ from typing import Final, cast
 
 import numpy as np
 
+from dronestab.rotations import rot_z, rotation_world_body, wrap_angle
 from services.fusion import model as m
 from services.fusion.config import FusionConfig
-from services.fusion.model import Array, Command, ModelParams, ProcessNoise, wrap_angle
+from services.fusion.model import Array, Command, ModelParams, ProcessNoise
 
 N: Final = m.N_STATES
 _DIAG: Final = slice(None, None, N + 1)
@@ -133,25 +134,6 @@ class Snapshot:
 _VISION_IDX: Final = [m.PX, m.PY, m.PZ, m.ROLL, m.PITCH, m.YAW]
 _VISION_H: Final = np.zeros((6, N))
 _VISION_H[range(6), _VISION_IDX] = 1.0
-
-
-def rot_z(a: float) -> Array:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def rotation_world_body(roll: float, pitch: float, yaw: float) -> Array:
-    """R = Rz(yaw)·Ry(pitch)·Rx(roll) (the project's ZYX convention, services/sim/dynamics.py)."""
-    cr, sr = math.cos(roll), math.sin(roll)
-    cp, sp = math.cos(pitch), math.sin(pitch)
-    cy, sy = math.cos(yaw), math.sin(yaw)
-    return np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ]
-    )
 
 
 def euler_zyx(R: Array) -> tuple[float, float, float]:

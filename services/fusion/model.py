@@ -53,6 +53,7 @@ from typing import Final, NamedTuple
 import numpy as np
 import numpy.typing as npt
 
+from dronestab.rotations import wrap_angle
 from services.fusion.config import GRAVITY_M_S2, FusionConfig
 
 Array = npt.NDArray[np.float64]
@@ -114,11 +115,6 @@ class ModelParams:
             tau_disturbance_s=cfg.disturbance_correlation_s if cfg.disturbance_states else 0.0,
             tau_bias_s=cfg.velocity_bias_correlation_s if cfg.velocity_bias_states else 0.0,
         )
-
-
-def wrap_angle(a: float) -> float:
-    """`a` wrapped to [-π, π)."""
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def references(

@@ -74,16 +74,8 @@ class FusionService:
         self._thread.join(timeout=2.0)
 
     def _handle(self, kind: str, msg: Message, receipt_ns: int) -> None:
-        core = self.core
-        if kind == "navdata":
-            assert isinstance(msg, Navdata)
-            core.on_navdata(msg, receipt_ns)
-        elif kind == "vision":
-            assert isinstance(msg, VisionPose)
-            core.on_vision(msg, receipt_ns)
-        else:
-            assert isinstance(msg, ControlCommand)
-            core.on_command(msg)
+        assert isinstance(msg, Navdata | VisionPose | ControlCommand), kind
+        self.core.on_message(msg, receipt_ns)
 
     def _run(self) -> None:
         period = 1.0 / self.cfg.publish_rate_hz

@@ -29,13 +29,14 @@ from typing import Literal
 import msgspec
 import numpy as np
 
+from dronestab.rotations import wrap_angle
 from schemas.base import Message
 from schemas.control_command import ControlCommand
 from schemas.geometry import Pose, Quat, Vec3
 from schemas.navdata import Navdata
 from schemas.sim_truth import SimTruth
 from schemas.vision_pose import VisionPose
-from services.fusion.model import Array, wrap_angle
+from services.fusion.model import Array
 from services.link import navdata as nd
 from services.link.convert import command_to_pcmd, navdata_to_message
 from services.link.navdata import CtrlStateMajor, OptionTag
@@ -373,15 +374,8 @@ def feed(core: object, events: list[tuple[int, Kind, Message]], until_ns: int | 
     for arrival, kind, msg in events:
         if until_ns is not None and arrival > until_ns:
             break
-        if kind == "navdata":
-            assert isinstance(msg, Navdata)
-            core.on_navdata(msg, arrival)
-        elif kind == "vision":
-            assert isinstance(msg, VisionPose)
-            core.on_vision(msg, arrival)
-        else:
-            assert isinstance(msg, ControlCommand)
-            core.on_command(msg)
+        assert isinstance(msg, Navdata | VisionPose | ControlCommand), kind
+        core.on_message(msg, arrival)
 
 
 def rescale_map(

@@ -36,9 +36,10 @@ from typing import Final
 import numpy as np
 import numpy.typing as npt
 
+from dronestab.rotations import quaternion_world_body, rotation_world_body, wrap_angle
 from services.link.navdata import ArdroneState, CtrlStateMajor
 from services.sim.config import GRAVITY_M_S2, SimConfig, WindConfig
-from services.sim.dynamics import Dynamics, Setpoint, quaternion_world_body, rotation_world_body, wrap_angle
+from services.sim.dynamics import Dynamics, Setpoint
 from services.sim.firmware import Firmware
 from services.sim.sensors import FloorHeight, FloorTexture, SensorReadings, Sensors, flat_floor, textured_floor
 from services.sim.wind import Wind

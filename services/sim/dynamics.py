@@ -29,9 +29,7 @@ import math
 from dataclasses import dataclass
 from typing import Final
 
-import numpy as np
-import numpy.typing as npt
-
+from dronestab.rotations import wrap_angle
 from services.sim.config import GRAVITY_M_S2, AirframeConfig, InnerLoopConfig, PushConfig
 
 MIN_TILT_COS: Final = 0.5
@@ -50,43 +48,6 @@ class Setpoint:
 
 
 MOTORS_OFF: Final = Setpoint(motors_on=False)
-
-
-def wrap_angle(a: float) -> float:
-    """`a` wrapped to [-π, π)."""
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
-
-
-def rotation_world_body(roll: float, pitch: float, yaw: float) -> npt.NDArray[np.float64]:
-    """R_world_body = Rz(yaw)·Ry(pitch)·Rx(roll) (maps body vectors to world)."""
-    cr, sr = math.cos(roll), math.sin(roll)
-    cp, sp = math.cos(pitch), math.sin(pitch)
-    cy, sy = math.cos(yaw), math.sin(yaw)
-    return np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ],
-        dtype=np.float64,
-    )
-
-
-def quaternion_world_body(roll: float, pitch: float, yaw: float) -> npt.NDArray[np.float64]:
-    """Unit quaternion (w, x, y, z) of R_world_body = Rz(yaw)·Ry(pitch)·Rx(roll), w >= 0."""
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    q = np.array(
-        [
-            cy * cp * cr + sy * sp * sr,
-            cy * cp * sr - sy * sp * cr,
-            cy * sp * cr + sy * cp * sr,
-            sy * cp * cr - cy * sp * sr,
-        ],
-        dtype=np.float64,
-    )
-    return q if q[0] >= 0.0 else -q
 
 
 def body_rates(

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from dronestab.rotations import quaternion_from_matrix
 from schemas.geometry import Pose, Quat, Vec3
 from schemas.vision_pose import VisionPose
 from services.sim.scene import Scene
@@ -49,15 +50,6 @@ class OracleConfig:
             v = getattr(self, name)
             if not lo <= v <= hi:
                 raise ValueError(f"oracle.{name} = {v} is outside [{lo}, {hi}]")
-
-
-def _quat_from_R(R: Array) -> tuple[float, float, float, float]:
-    w = math.sqrt(max(0.0, 1.0 + R[0, 0] + R[1, 1] + R[2, 2])) / 2.0
-    x = math.copysign(math.sqrt(max(0.0, 1.0 + R[0, 0] - R[1, 1] - R[2, 2])) / 2.0, R[2, 1] - R[1, 2])
-    y = math.copysign(math.sqrt(max(0.0, 1.0 - R[0, 0] + R[1, 1] - R[2, 2])) / 2.0, R[0, 2] - R[2, 0])
-    z = math.copysign(math.sqrt(max(0.0, 1.0 - R[0, 0] - R[1, 1] + R[2, 2])) / 2.0, R[1, 0] - R[0, 1])
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    return (w / n, x / n, y / n, z / n)
 
 
 def _rot(axis_angle: Array) -> Array:
@@ -128,7 +120,7 @@ class OracleVision:
         msg = VisionPose(
             t_sample_ns=t_sample_ns,
             frame_number=frame_number,
-            T_map_cam=Pose(position=Vec3(*map(float, p)), orientation=Quat(*_quat_from_R(R))),
+            T_map_cam=Pose(position=Vec3(*map(float, p)), orientation=Quat(*quaternion_from_matrix(R))),
             covariance=[float(x) for x in cov.ravel()],
             quality="good",
             inliers=300,

@@ -33,8 +33,9 @@ from typing import Final, NamedTuple
 import numpy as np
 import numpy.typing as npt
 
+from dronestab.rotations import wrap_angle
 from services.sim.config import DEG, GRAVITY_M_S2, AirframeConfig, SensorConfig
-from services.sim.dynamics import Dynamics, wrap_angle
+from services.sim.dynamics import Dynamics
 from services.sim.wind import NormalStream, OrnsteinUhlenbeck, Stream, rng_for
 
 FloorHeight = Callable[[float, float], float]

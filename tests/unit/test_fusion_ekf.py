@@ -16,6 +16,7 @@ import msgspec
 import numpy as np
 import pytest
 
+from dronestab.rotations import rotation_world_body
 from schemas.base import Message
 from schemas.control_command import ControlCommand
 from schemas.geometry import Pose, Quat, Vec3
@@ -25,7 +26,7 @@ from services.fusion import model as m
 from services.fusion.buffer import CommandBuffer
 from services.fusion.config import FusionConfig
 from services.fusion.core import FusionCore, command_sample
-from services.fusion.ekf import camera_mount, rotation_world_body
+from services.fusion.ekf import camera_mount
 from services.fusion.model import ModelParams
 from services.fusion.simdata import _quat_of, _rodrigues
 

@@ -14,6 +14,7 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
+from dronestab.rotations import rotation_world_body
 from services.link.navdata import CtrlStateMajor
 from services.sim.config import (
     CALM_AIR,
@@ -27,7 +28,7 @@ from services.sim.config import (
     WindConfig,
 )
 from services.sim.drone import SimDrone
-from services.sim.dynamics import MOTORS_OFF, Dynamics, Setpoint, rotation_world_body
+from services.sim.dynamics import MOTORS_OFF, Dynamics, Setpoint
 
 TAKEOFF = 1 << 9
 COMMAND_PERIOD_S = 0.03  # the SDK's 30 ms command period
