@@ -196,7 +196,16 @@ def cmd_up(args: argparse.Namespace) -> int:
         specs.append(ServiceSpec("sim", dronestab_argv("sim", "--scene", args.sim, "--address", address)))
     else:
         address = args.drone
-    specs.append(ServiceSpec("link", dronestab_argv("link", "--drone", address)))
+    run_dir = args.run_dir or Path("out/runs") / time.strftime("%Y%m%d-%H%M%S")
+    if args.sim:
+        sim_argv = [*list(specs[-1].argv), "--seed", str(args.seed), "--truth-file", str(run_dir / "truth.tum")]
+        if args.oracle_vision:
+            sim_argv.append("--oracle-vision")
+        specs[-1] = ServiceSpec("sim", tuple(sim_argv))
+    link_argv = ["link", "--drone", address]
+    if not args.fake_drone:
+        link_argv += ["--navdata-mode", "full"]  # 200 Hz navdata for the filter
+    specs.append(ServiceSpec("link", dronestab_argv(*link_argv)))
     if not args.fake_drone:
         specs.append(ServiceSpec("fusion", dronestab_argv("fusion")))
         specs.append(ServiceSpec("control", dronestab_argv("control")))
@@ -204,7 +213,11 @@ def cmd_up(args: argparse.Namespace) -> int:
         specs.append(ServiceSpec("viewer", dronestab_argv("view", "--save", str(args.record))))
     if args.mcap:
         specs.append(ServiceSpec("recorder", dronestab_argv("record", str(args.mcap))))
-    run_dir = args.run_dir or Path("out/runs") / time.strftime("%Y%m%d-%H%M%S")
+    if args.mission:
+        mission_argv = ["mission", args.mission, "--out", str(run_dir), "--push", str(args.push)]
+        if args.hold is not None:
+            mission_argv += ["--hold-s", str(args.hold)]
+        specs.append(ServiceSpec("mission", dronestab_argv(*mission_argv), restart=False, ends_run=True))
     sup = Supervisor(specs, router_listen=listen, connect=connect, drone_id=args.drone_id, run_dir=run_dir)
 
     def handler(signum: int, frame: object) -> None:
@@ -213,6 +226,22 @@ def cmd_up(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
     return sup.run(duration_s=args.duration)
+
+
+def cmd_mission(args: argparse.Namespace) -> int:
+    from dronestab.bus import Bus
+    from services.ops.mission import MissionOptions, run_mission
+
+    try:
+        opts = MissionOptions(args.name, push_m=args.push, hold_s=args.hold_s, out=args.out)
+    except ValueError as e:
+        print(f"dronestab mission: {e}", file=sys.stderr)
+        return 2
+    bus = Bus.open(_bus_options(args), args.drone_id, "mission", wait_s=30.0)  # type: ignore[arg-type]
+    try:
+        return 0 if run_mission(bus, opts, sys.stdout).ok else 1
+    finally:
+        bus.close()
 
 
 def cmd_teleop(args: argparse.Namespace) -> int:
@@ -341,6 +370,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from services.ops.mission import MISSIONS
+
     p = argparse.ArgumentParser(prog="dronestab", description=__doc__.splitlines()[0])
     p.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for debug)")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
@@ -455,7 +486,24 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--listen", action="append", metavar="ENDPOINT", help="router endpoint (tcp/127.0.0.1:7447)")
     up.add_argument("--connect", action="append", metavar="ENDPOINT", help="endpoint the services connect to")
     up.add_argument("--run-dir", type=Path, help="where run.log goes (default out/runs/<time>)")
+    up.add_argument("--seed", type=int, default=0, help="simulator seed (with --sim)")
+    up.add_argument(
+        "--oracle-vision",
+        action="store_true",
+        help="the simulator's stand-in vision/pose (with --sim; not the product)",
+    )
+    up.add_argument("--mission", choices=MISSIONS, help="fly a scripted mission; the run ends when it does")
+    up.add_argument("--push", type=float, default=0.2, help="[m] the mission's sideways push (simulator)")
+    up.add_argument("--hold", type=float, help="[s] how long the mission holds (default 20)")
     up.set_defaults(func=cmd_up)
+
+    mis = sub.add_parser("mission", help="fly a scripted mission over the bus (take off, hold, push, land)")
+    mis.add_argument("name", choices=MISSIONS)
+    mis.add_argument("--push", type=float, default=0.2, help="[m] sideways push (simulator only)")
+    mis.add_argument("--hold-s", type=float, default=20.0, help="[s] hold after the push (default 20)")
+    mis.add_argument("--out", type=Path, help="write summary.json here")
+    _add_bus_args(mis)
+    mis.set_defaults(func=cmd_mission)
 
     tele = sub.add_parser("teleop", help="fly with the keyboard (30 Hz commands, hover when no key is held)")
     tele.add_argument("--tilt", type=float, default=0.3, help="tilt command while a key is held, fraction (0-1)")

@@ -43,6 +43,7 @@ class ServiceSpec:
     name: str
     argv: tuple[str, ...]
     restart: bool = True
+    ends_run: bool = False  # when it exits (a scripted mission), the run ends: land, stop the rest
 
 
 @dataclass
@@ -143,6 +144,9 @@ class Supervisor:
             self.say("supervisor", f"{child.spec.name} exited with {rc} (not restarted)")
             child.failed = rc != 0
             child.proc = None
+            if child.spec.ends_run:
+                self.say("supervisor", f"{child.spec.name} finished: ending the run")
+                self.stop_requested.set()
             return
         if len(child.exits) > self.max_restarts:
             child.failed = True
@@ -204,7 +208,7 @@ class Supervisor:
         if alive:
             child.backoff_s = BACKOFF_START_S  # it came up: the next crash starts the backoff again
             self.say("supervisor", f"{name} is alive on the bus")
-        elif running:
+        elif running and child.spec.restart:
             self.say("supervisor", f"{name} lost its liveliness token while its process runs: hung or cut off?")
 
     def _watch(self, deadline: float | None) -> None:

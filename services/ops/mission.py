@@ -1,0 +1,162 @@
+"""`dronestab mission NAME`: a scripted flight as a sequence of operator requests, with progress and a summary.
+
+The main job (`dronestab up --sim college-room --mission hold-push ...`) runs this as one more supervised process:
+it waits for the services it needs (liveliness tokens), then steps through the mission, printing one line per step,
+and exits; the supervisor ends the run when it does (landing first if the drone still flies). It is only a client of
+the bus — every step is an `ops/*` request the operator could type with `dronestab ctl` — so it flies a real drone
+the same way (`push` is skipped there: only the simulator serves it).
+
+Missions:
+- `hold-push`: take off, wait for the climb, initialise the map (`ops/init`, when a vision service is alive), hold
+  here, settle, push 20 cm sideways (simulator), hold for `--hold-s`, land. The paper's experiment.
+- `hover`: take off, hold for `--hold-s`, land.
+
+With ground truth on the bus (`sim/truth`) the summary (`--out DIR/summary.json`) has the hold error against truth:
+`error_after_m` (horizontal distance from the hold point at the end of the hold), `rms_m`, `max_excursion_m`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+from schemas import Navdata, OpsRequest, SimTruth
+
+MISSIONS = ("hold-push", "hover")
+WAIT_SERVICES_S = 60.0  # [s] how long to wait for the needed services' liveliness
+CLIMB_S = 2.0  # [s] after the take-off reply, the firmware's climb settles
+SETTLE_S = 4.0  # [s] hold before the push
+
+
+@dataclass
+class MissionOptions:
+    name: str = "hold-push"
+    push_m: float = 0.2  # [m] sideways (world +y) push
+    hold_s: float = 20.0  # [s] hold after the push (the paper: 20 s)
+    out: Path | None = None  # summary.json goes here
+
+    def __post_init__(self) -> None:
+        if self.name not in MISSIONS:
+            raise ValueError(f"unknown mission {self.name!r}; known: {', '.join(MISSIONS)}")
+        if not 0.0 <= abs(self.push_m) <= 1.0:
+            raise ValueError(f"push {self.push_m} m must be within ±1 m")
+        if not 1.0 <= self.hold_s <= 600.0:
+            raise ValueError(f"hold {self.hold_s} s must be in [1, 600] s")
+
+
+@dataclass
+class MissionResult:
+    ok: bool = False
+    message: str = ""
+    steps: list[dict[str, Any]] = field(default_factory=list)
+    error_after_m: float = math.nan
+    rms_m: float = math.nan
+    max_excursion_m: float = math.nan
+    truth_samples: int = 0
+
+
+class _Step(Exception):
+    """A step that failed: the mission stops (and lands if flying)."""
+
+
+def run_mission(bus: Any, opts: MissionOptions, out: TextIO) -> MissionResult:
+    """Fly the mission over `bus` (a dronestab.bus.Bus). Never raises for a refused step: the result says why."""
+    res = MissionResult()
+    t0 = time.monotonic()
+
+    def say(msg: str) -> None:
+        out.write(f"[mission {time.monotonic() - t0:6.1f} s] {msg}\n")
+        out.flush()
+
+    def request(verb: str, timeout_s: float, **kw: float) -> None:
+        req = OpsRequest(verb=verb, timeout_s=timeout_s, requester="mission", **kw)  # type: ignore[arg-type]
+        reply = bus.request(verb, req, timeout_s=timeout_s + 1.0)
+        res.steps.append({"verb": verb, "ok": reply.ok, "message": reply.message, "elapsed_s": reply.elapsed_s})
+        say(f"{verb}: {'ok' if reply.ok else 'FAILED'}: {reply.message}")
+        if not reply.ok:
+            raise _Step(f"{verb}: {reply.message}")
+
+    flying = False
+    try:
+        for service in ("link", "control"):
+            say(f"waiting for {service} ...")
+            if not bus.wait_alive(service, WAIT_SERVICES_S):
+                raise _Step(f"{service} never came up on the bus")
+        nav = bus.subscribe_latest("link/navdata", Navdata)
+        first, _ = nav.wait_newer(0, timeout=20.0)
+        if first is None:
+            raise _Step("no navdata from the drone")
+        say(f"navdata flowing: battery {first.battery_pct:.0f} %")
+        alive = bus.alive_services(timeout_s=1.0)
+        truth_q = bus.subscribe_fifo("sim/truth", SimTruth, maxlen=400_000) if "sim" in alive else None
+        request("takeoff", 15.0)
+        flying = True
+        time.sleep(CLIMB_S)
+        if "vision" in alive:
+            request("init", 30.0)
+        request("hold", 5.0)
+        if opts.name == "hold-push":
+            time.sleep(SETTLE_S)
+            hold_point = _latest_truth(truth_q)
+            if "sim" in alive:
+                request("push", 2.0, dx=0.0, dy=opts.push_m)
+            else:
+                say("push: skipped (no simulator on the bus)")
+        else:
+            hold_point = _latest_truth(truth_q)
+        t_start_ns = time.time_ns()
+        say(f"holding for {opts.hold_s:.0f} s ...")
+        deadline = time.monotonic() + opts.hold_s
+        while (left := deadline - time.monotonic()) > 0:
+            time.sleep(min(5.0, left))
+            if left > 5.0:
+                say(f"  {left - 5.0:.0f} s to go")
+        if truth_q is not None and hold_point is not None:
+            _measure(res, truth_q, hold_point, t_start_ns)
+            say(f"hold error against truth: {res.error_after_m:.3f} m after {opts.hold_s:.0f} s, rms {res.rms_m:.3f} m")
+        request("land", 15.0)
+        flying = False
+        res.ok = True
+        res.message = "mission complete"
+    except _Step as e:
+        res.message = str(e)
+        say(f"mission stopped: {e}")
+        if flying:
+            with contextlib.suppress(_Step):
+                request("land", 15.0)
+    if opts.out is not None:
+        opts.out.mkdir(parents=True, exist_ok=True)
+        (opts.out / "summary.json").write_text(json.dumps(res.__dict__, indent=2, default=float) + "\n")
+        say(f"summary in {opts.out / 'summary.json'}")
+    return res
+
+
+def _latest_truth(truth_q: Any) -> tuple[float, float] | None:
+    if truth_q is None:
+        return None
+    last = None
+    while (t := truth_q.get()) is not None:
+        if not t.camera_exposure:
+            last = t
+    if last is None:
+        return None
+    return (last.T_world_body.position.x, last.T_world_body.position.y)
+
+
+def _measure(res: MissionResult, truth_q: Any, hold_point: tuple[float, float], t_start_ns: int) -> None:
+    errs: list[float] = []
+    while (t := truth_q.get()) is not None:
+        if t.camera_exposure or t.t_sample_ns < t_start_ns:
+            continue
+        p = t.T_world_body.position
+        errs.append(math.hypot(p.x - hold_point[0], p.y - hold_point[1]))
+    res.truth_samples = len(errs)
+    if errs:
+        res.error_after_m = errs[-1]
+        res.rms_m = math.sqrt(sum(e * e for e in errs) / len(errs))
+        res.max_excursion_m = max(errs)
