@@ -56,3 +56,42 @@ def test_ctl_verbs_and_refusals_against_the_simulator(router_endpoint, bus_facto
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
+
+
+def test_ctl_goto_before_the_map_and_vision_verbs_without_vision(router_endpoint, bus_factory, capsys) -> None:
+    """Flying on navdata alone (no visual map yet): goto and hold are refused with the reason, keyframe says no
+    service serves it (the vision service is not running), emergency is honoured."""
+    address = f"127.0.0.{random.randint(20, 250)}"
+    env = {**os.environ, "RUST_LOG": "error"}
+    ep = ["--connect", router_endpoint]
+    procs = [
+        subprocess.Popen([sys.executable, "-m", "dronestab", "sim", "--address", address, "--no-video", *ep], env=env),
+        subprocess.Popen([sys.executable, "-m", "dronestab", "link", "--drone", address, "--no-video", *ep], env=env),
+        subprocess.Popen([sys.executable, "-m", "dronestab", "fusion", *ep], env=env),
+        subprocess.Popen([sys.executable, "-m", "dronestab", "control", *ep], env=env),
+    ]  # fmt: skip
+    bus = bus_factory("tester")
+    try:
+        for service in ("sim", "link", "fusion", "control"):
+            assert bus.wait_alive(service, 30), service
+        nav = bus.subscribe_latest("link/navdata", Navdata)
+        wait_until(lambda: (m := nav.get()) is not None and m.ctrl_state_name == "LANDED", 30, "landed navdata")
+        assert cli_main(["ctl", "takeoff", "--timeout", "15", *ep]) == 0
+        capsys.readouterr()
+        assert cli_main(["ctl", "goto", "0.5", "0", "1", "0", *ep]) == 1
+        assert "map" in capsys.readouterr().out
+        assert cli_main(["ctl", "hold", *ep]) == 1
+        assert "map" in capsys.readouterr().out
+        assert cli_main(["ctl", "keyframe", "--timeout", "1", *ep]) == 1
+        assert "no service answered ops/keyframe" in capsys.readouterr().out
+        assert cli_main(["ctl", "emergency", *ep]) == 0
+        wait_until(lambda: (m := nav.get()) is not None and not m.flying, 10, "motors cut")
+    finally:
+        for p in procs:
+            p.send_signal(signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
