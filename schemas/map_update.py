@@ -25,6 +25,19 @@ class MapUpdate(Message, frozen=True, kw_only=True):
         default_factory=list
     )
     scale: Annotated[float, doc("[m per map unit] metric scale estimate (1 when metric)")] = 1.0
+    # Per point, for the tracker's patch warps (empty in a viewer-only snapshot):
+    point_source_kf: Annotated[list[int], doc("keyframe id the point's patch comes from")] = msgspec.field(
+        default_factory=list
+    )
+    point_source_level: Annotated[list[int], doc("pyramid level of the patch in the source keyframe")] = msgspec.field(
+        default_factory=list
+    )
+    point_source_uv: Annotated[list[float], doc("[px] N*2 level-0 patch centre in the source keyframe")] = (
+        msgspec.field(default_factory=list)
+    )
+    point_normals: Annotated[list[float], doc("N*3 unit patch normals, map frame")] = msgspec.field(
+        default_factory=list
+    )
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -32,3 +45,9 @@ class MapUpdate(Message, frozen=True, kw_only=True):
             raise ValueError("points must hold 3 floats per point id")
         if len(self.keyframe_poses) != 7 * len(self.keyframe_ids):
             raise ValueError("keyframe_poses must hold 7 floats per keyframe id")
+        n = len(self.point_ids)
+        if self.point_source_kf or self.point_source_level or self.point_source_uv or self.point_normals:
+            if not (len(self.point_source_kf) == len(self.point_source_level) == n):
+                raise ValueError("point_source_kf and point_source_level must hold one value per point id")
+            if len(self.point_source_uv) != 2 * n or len(self.point_normals) != 3 * n:
+                raise ValueError("point_source_uv must hold 2 and point_normals 3 floats per point id")

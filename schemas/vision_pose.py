@@ -29,7 +29,16 @@ class VisionPose(Message, frozen=True, kw_only=True):
     relocalised: Annotated[bool, doc("this pose comes from relocalisation")] = False
     source: Annotated[Literal["vision", "oracle"], doc("real tracker or the simulator's stand-in")] = "vision"
     reset_counter: Annotated[int, doc("bumped when the map is reset (poses jump)")] = 0
+    tracked: Annotated[
+        list[float], doc("for viewers: N*4 of u, v [level-0 px], pyramid level, 1 inlier / 0 outlier")
+    ] = msgspec.field(default_factory=list)
+    map_version: Annotated[int, msgspec.Meta(ge=0, description="map version tracked against")] = 0
+    timings_ms: Annotated[dict[str, float], doc("[ms] tracker stage times for this frame")] = msgspec.field(
+        default_factory=dict
+    )
 
     def __post_init__(self) -> None:
         super().__post_init__()
         require_len("VisionPose.covariance", self.covariance, 36)
+        if len(self.tracked) % 4:
+            raise ValueError("VisionPose.tracked must hold 4 floats per tracked point")

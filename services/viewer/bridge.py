@@ -84,6 +84,7 @@ for drawing frusta. The vision service's calibrated camera model is the referenc
 
 BODY_AXIS_LENGTH_M: Final = 0.3  # [m] axes drawn at the fused / true body poses
 PREDICTED_AXIS_LENGTH_M: Final = 0.15  # [m]
+LEVEL_COLOURS = np.array([[230, 40, 40], [240, 220, 40], [40, 220, 40], [60, 120, 255]], np.uint8)
 QUALITY_LEVEL: Final = {"good": 2.0, "poor": 1.0, "lost": 0.0}
 
 VideoMode = Literal["stream", "jpeg", "grey", "off"]
@@ -619,19 +620,31 @@ class Bridge:
         self._series(bp.VISION_INLIERS, t, [float(m.inliers), float(m.attempted)])
         self._series(bp.VISION_QUALITY, t, QUALITY_LEVEL[m.quality])
         self._text(bp.LOG_VISION, "vision", f"tracking {m.quality}, scale {m.scale_status}, reset {m.reset_counter}")
-        # Hook: VisionPose (schema v1) carries no tracked features yet. When the tracker publishes them (pixel
-        # coordinates in the source frame, e.g. a `features_px` N*2 field and an inlier mask), call
-        # self.log_tracked_features(t, "front", uv, ok) here; it draws them over the camera video.
+        if m.tracked:
+            tr = np.asarray(m.tracked, dtype=np.float64).reshape(-1, 4)
+            self.log_tracked_features(t, "front", tr[:, :2], tr[:, 3] > 0.5, tr[:, 2].astype(np.int64))
 
     def log_tracked_features(
-        self, t_ns: int, camera: str, uv_px: npt.NDArray[np.float64], ok: npt.NDArray[np.bool_] | None = None
+        self,
+        t_ns: int,
+        camera: str,
+        uv_px: npt.NDArray[np.float64],
+        ok: npt.NDArray[np.bool_] | None = None,
+        level: npt.NDArray[np.int64] | None = None,
     ) -> None:
-        """Draw tracked features (N, 2) [px] over a camera's video at t_ns; `ok` marks inliers (green) vs outliers."""
+        """Draw tracked features (N, 2) [px] over a camera's video at t_ns: colour by pyramid level (PTAM's red,
+        yellow, green, blue for levels 0-3), outliers (`ok` False) grey and small."""
         self._set_time(t_ns)
-        colors = None
+        n = len(uv_px)
+        if level is not None:
+            colors = LEVEL_COLOURS[np.clip(level, 0, len(LEVEL_COLOURS) - 1)]
+        else:
+            colors = np.tile(np.array([[40, 220, 40]], np.uint8), (n, 1))
+        radii = np.full(n, 2.5)
         if ok is not None:
-            colors = np.where(ok[:, None], [[40, 220, 40]], [[230, 60, 40]]).astype(np.uint8)
-        self.rec.log(bp.features_entity(camera), rr.Points2D(uv_px, radii=2.0, colors=colors))
+            colors = np.where(ok[:, None], colors, np.array([[150, 150, 150]], np.uint8)).astype(np.uint8)
+            radii = np.where(ok, 2.5, 1.2)
+        self.rec.log(bp.features_entity(camera), rr.Points2D(uv_px, radii=radii, colors=colors))
 
     def _on_map(self, m: MapUpdate) -> None:
         t = self._at(m)

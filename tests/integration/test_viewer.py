@@ -30,6 +30,7 @@ from schemas.map_update import MapUpdate
 from schemas.navdata import Navdata
 from schemas.sim_truth import SimTruth
 from schemas.video import VideoFrame
+from schemas.vision_pose import VisionPose
 from services.viewer import blueprint as bp
 from services.viewer.bridge import (
     Bridge,
@@ -199,6 +200,8 @@ def test_bridge_logs_scripted_messages_on_sample_time(tmp_path) -> None:
         msgs.append((topics.FUSION_STATE, FusionState(t_sample_ns=t, state=state, covariance=cov)))
         msgs.append((topics.LINK_NAVDATA, Navdata(t_sample_ns=t, battery_pct=77.0, altitude=1.0, roll=0.01)))
     msgs.append((topics.VISION_MAP, MapUpdate(t_sample_ns=t0, point_ids=[1, 2], points=[0, 0, 1, 1, 1, 1])))
+    tracked = [100.0, 50.0, 0, 1, 200.0, 60.0, 2, 1, 300.0, 70.0, 1, 0]  # u, v, level, inlier
+    msgs.append((topics.VISION_POSE, VisionPose(t_sample_ns=t0, quality="good", tracked=tracked)))
     for topic, msg in msgs:
         bridge.inbox.put(topic, msg)
     stats = bridge.run(threading.Event(), duration_s=0.2)
@@ -206,13 +209,16 @@ def test_bridge_logs_scripted_messages_on_sample_time(tmp_path) -> None:
     rec.disconnect()
     assert stats.handler_errors == 0 and stats.messages[topics.FUSION_STATE] == 20
     rows = rrd_rows(path)
-    for entity in (bp.TRUTH_BODY, bp.FUSION_BODY, bp.FUSION_COVARIANCE, bp.NAVDATA_BATTERY, bp.MAP_POINTS):
+    features = bp.features_entity("front")
+    for entity in (bp.TRUTH_BODY, bp.FUSION_BODY, bp.FUSION_COVARIANCE, bp.NAVDATA_BATTERY, bp.MAP_POINTS, features):
         assert rows.get("/" + entity, 0) > 0, f"{entity} missing: {sorted(rows)}"
     errors = rrd_column(path, "/" + bp.ERROR_POSITION, "Scalars:scalars")
     assert len(errors) == 20
     np.testing.assert_allclose(np.array(errors), [[0.05, 0.0, 0.0, 0.05]] * 20, atol=1e-9)
     times = rrd_column(path, "/" + bp.NAVDATA_BATTERY, bp.SAMPLE_TIMELINE)
     assert sorted(times) == [t0 + i * 33 * MS for i in range(20)]  # logged at t_sample_ns, not receipt time
+    (uv,) = rrd_column(path, "/" + features, "Points2D:positions")
+    np.testing.assert_allclose(np.asarray(uv).reshape(-1, 2), [[100, 50], [200, 60], [300, 70]])
     sigma = rrd_column(path, "/" + bp.FUSION_SIGMA, "Scalars:scalars")
     np.testing.assert_allclose(sigma[0], [0.2, 0.2, 0.2])
 

@@ -1,0 +1,152 @@
+"""Tunables of the mapping side of the vision service: map initialisation, bundle adjustment and the mapper.
+
+Three frozen dataclasses, one per module (`InitConfig` for init.py, `BundleConfig` for bundle.py, `MapperConfig` for
+mapper.py and epipolar.py). Every field states its unit in a comment and is range-checked in `__post_init__`, so a
+bad value fails where it is set, not deep inside an optimisation. Pixel quantities are level-0 pixels unless the name
+says `_level` (pixels of the pyramid level the measurement lives on). Defaults follow PTAM (Klein & Murray 2007) where
+PTAM has a number, otherwise they were tuned on the synthetic college-room scene and the EuRoC V1_01 head.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+
+def _check(cond: bool, msg: str) -> None:
+    if not cond:
+        raise ValueError(msg)
+
+
+def _in(name: str, value: float, lo: float, hi: float, unit: str = "") -> None:
+    u = f" {unit}" if unit else ""
+    _check(math.isfinite(value) and lo <= value <= hi, f"{name} = {value}{u} must be in [{lo}, {hi}]{u}")
+
+
+@dataclass(frozen=True)
+class BundleConfig:
+    """Bundle adjustment (bundle.py)."""
+
+    sigma_px: float = 1.0  # [level px] std of a corner measurement on its pyramid level (x 2^level at level 0)
+    huber_k: float = 1.345  # [sigmas] Huber threshold of the first (convex) phase
+    tukey_k: float = 4.685  # [sigmas] Tukey cut-off of the second phase (weight 0 beyond)
+    huber_iterations: int = 8  # max LM iterations with Huber
+    tukey_iterations: int = 6  # max LM iterations with Tukey (0: Huber only)
+    relative_error_tol: float = 1e-4  # [-] a phase stops when the error drops by less than this fraction
+    lambda_initial: float = 1e-4  # [-] LM initial damping
+    fixed_pose_sigma: float = 1e-6  # [m, rad] prior holding fixed keyframes (a strong prior, not a constraint)
+    scale_sigma_m: float = 1e-5  # [m] range prior holding the scale gauge (see bundle.py)
+    local_neighbours: int = 4  # adjustable keyframes besides the new one in local BA (PTAM: 4)
+    cull_sigmas: float = 3.0  # [sigmas] observations reprojecting worse than this after BA are dropped
+    min_observations: int = 2  # points left with fewer observations are marked bad
+
+    def __post_init__(self) -> None:
+        _in("sigma_px", self.sigma_px, 0.05, 10.0, "px")
+        _in("huber_k", self.huber_k, 0.1, 20.0, "sigmas")
+        _in("tukey_k", self.tukey_k, 0.5, 50.0, "sigmas")
+        _in("huber_iterations", self.huber_iterations, 1, 200)
+        _in("tukey_iterations", self.tukey_iterations, 0, 200)
+        _in("relative_error_tol", self.relative_error_tol, 0.0, 0.5)
+        _in("lambda_initial", self.lambda_initial, 1e-12, 1e6)
+        _in("fixed_pose_sigma", self.fixed_pose_sigma, 1e-12, 1e-2, "m/rad")
+        _in("scale_sigma_m", self.scale_sigma_m, 1e-12, 1e-1, "m")
+        _in("local_neighbours", self.local_neighbours, 0, 50)
+        _in("cull_sigmas", self.cull_sigmas, 1.0, 100.0, "sigmas")
+        _in("min_observations", self.min_observations, 2, 100)
+
+
+@dataclass(frozen=True)
+class InitConfig:
+    """Two-keyframe map initialisation (init.py)."""
+
+    n_levels: int = 4  # pyramid levels of the keyframes (PTAM: 4)
+    fast_threshold: int = 12  # [grey levels] FAST threshold
+    max_corners: int = 1000  # corners of keyframe 1 tracked into keyframe 2 (grid-spread best Shi-Tomasi)
+    keyframe_corners_per_level: int = 1500  # FAST corners kept per pyramid level of a keyframe (for the mapper)
+    lk_window_px: int = 21  # [px] Lucas-Kanade window side
+    lk_levels: int = 4  # LK pyramid levels (0-based max level + 1)
+    lk_iterations: int = 30  # LK iterations per level
+    fb_max_px: float = 0.7  # [px] forward-backward check: max distance of the back-tracked point from its start
+    ransac_threshold_px: float = 1.0  # [px] five-point RANSAC inlier threshold (converted with the mean focal length)
+    ransac_confidence: float = 0.999  # [-]
+    max_reprojection_px: float = 2.0  # [px] triangulated points must reproject this well in both keyframes
+    min_point_parallax_deg: float = 0.3  # [deg] points with less parallax (ill-defined depth) are not kept
+    min_median_parallax_deg: float = 0.5  # [deg] below this the move is too small / a rotation: fail
+    min_tracked: int = 100  # correspondences needed after tracking
+    min_inliers: int = 60  # essential-matrix inliers needed
+    min_points: int = 50  # triangulated points needed (after BA and culling)
+    max_final_rms_px: float = 1.5  # [px] BA must end below this RMS reprojection error
+    max_depth_baselines: float = 500.0  # [baselines] points farther than this are dropped (parallax ~0.1 deg)
+
+    def __post_init__(self) -> None:
+        _in("n_levels", self.n_levels, 1, 6)
+        _in("fast_threshold", self.fast_threshold, 1, 200, "grey levels")
+        _in("max_corners", self.max_corners, 10, 20000)
+        _in("keyframe_corners_per_level", self.keyframe_corners_per_level, 10, 20000)
+        _in("lk_window_px", self.lk_window_px, 5, 101, "px")
+        _in("lk_levels", self.lk_levels, 1, 8)
+        _in("lk_iterations", self.lk_iterations, 1, 200)
+        _in("fb_max_px", self.fb_max_px, 0.01, 10.0, "px")
+        _in("ransac_threshold_px", self.ransac_threshold_px, 0.05, 20.0, "px")
+        _in("ransac_confidence", self.ransac_confidence, 0.5, 0.999999)
+        _in("max_reprojection_px", self.max_reprojection_px, 0.1, 20.0, "px")
+        _in("min_point_parallax_deg", self.min_point_parallax_deg, 0.0, 30.0, "deg")
+        _in("min_median_parallax_deg", self.min_median_parallax_deg, 0.0, 30.0, "deg")
+        _in("min_tracked", self.min_tracked, 8, 100000)
+        _in("min_inliers", self.min_inliers, 8, 100000)
+        _in("min_points", self.min_points, 5, 100000)
+        _in("max_final_rms_px", self.max_final_rms_px, 0.1, 20.0, "px")
+        _in("max_depth_baselines", self.max_depth_baselines, 10.0, 1e5, "baselines")
+
+
+@dataclass(frozen=True)
+class MapperConfig:
+    """Keyframe insertion, epipolar search and map maintenance (mapper.py, epipolar.py)."""
+
+    bundle: BundleConfig = BundleConfig()
+    # Re-finding existing points in a new keyframe.
+    refind_radius_px: float = 4.0  # [search-level px] search radius around the projected position (pose is tracked)
+    refind_max_rms_grey: float = 18.0  # [grey levels] max RMS zero-mean patch difference of a re-found point
+    refind_max_view_angle_deg: float = 60.0  # [deg] skip points seen this obliquely relative to their source view
+    refind_margin_px: float = 6.0  # [px] projections closer than this to the image edge are not searched
+    refind_neighbours: int = 4  # new points are also searched in this many more keyframes (PTAM's ReFindNewlyMade)
+    # New points by epipolar search.
+    new_point_levels: tuple[int, ...] = (0, 1, 2, 3)  # pyramid levels whose corners seed new points
+    max_new_points_per_level: int = 300  # candidates tried per level, best Shi-Tomasi first
+    exclusion_px: float = 4.0  # [level px] corners this close to an existing measurement seed no new point
+    depth_range_factor: float = 4.0  # [-] epipolar segment from median depth / f to median depth * f
+    min_depth_m: float = 0.05  # [m] the segment never starts closer than this
+    epipolar_line_px: float = 1.5  # [level px] candidate corners this close to the epipolar curve are compared
+    epipolar_max_rms_grey: float = 15.0  # [grey levels] max RMS zero-mean patch difference of an epipolar match
+    ambiguity_ratio: float = 0.7  # [-] accept only when best ZMSSD <= ratio x second best (elsewhere on the line)
+    ambiguity_exclusion_px: float = 3.0  # [level px] candidates this close to the best are not a "second best"
+    min_parallax_deg: float = 0.5  # [deg] new points need this much parallax
+    max_reprojection_px: float = 2.0  # [level px] new points must reproject this well in both keyframes
+    subpixel_iterations: int = 10  # Gauss-Newton iterations of the sub-pixel patch alignment
+    # Outlier culling from the tracker's statistics.
+    cull_min_attempts: int = 20  # [searches] statistics are trusted after this many tracker searches
+    cull_min_found_ratio: float = 0.3  # [-] points found in fewer of the tracker's searches are removed
+
+    def __post_init__(self) -> None:
+        _in("refind_radius_px", self.refind_radius_px, 0.5, 64.0, "px")
+        _in("refind_max_rms_grey", self.refind_max_rms_grey, 1.0, 128.0, "grey levels")
+        _in("refind_max_view_angle_deg", self.refind_max_view_angle_deg, 1.0, 90.0, "deg")
+        _in("refind_margin_px", self.refind_margin_px, 0.0, 64.0, "px")
+        _in("refind_neighbours", self.refind_neighbours, 0, 50)
+        _check(
+            len(self.new_point_levels) > 0 and all(0 <= lv <= 5 for lv in self.new_point_levels),
+            f"new_point_levels {self.new_point_levels} must be a non-empty tuple of levels in [0, 5]",
+        )
+        _in("max_new_points_per_level", self.max_new_points_per_level, 0, 20000)
+        _in("exclusion_px", self.exclusion_px, 0.0, 64.0, "px")
+        _in("depth_range_factor", self.depth_range_factor, 1.1, 100.0)
+        _in("min_depth_m", self.min_depth_m, 1e-3, 10.0, "m")
+        _in("epipolar_line_px", self.epipolar_line_px, 0.1, 20.0, "px")
+        _in("epipolar_max_rms_grey", self.epipolar_max_rms_grey, 1.0, 128.0, "grey levels")
+        _in("ambiguity_ratio", self.ambiguity_ratio, 0.05, 1.0)
+        _in("ambiguity_exclusion_px", self.ambiguity_exclusion_px, 0.0, 64.0, "px")
+        _in("min_parallax_deg", self.min_parallax_deg, 0.0, 30.0, "deg")
+        _in("max_reprojection_px", self.max_reprojection_px, 0.1, 20.0, "px")
+        _in("subpixel_iterations", self.subpixel_iterations, 0, 100)
+        _in("cull_min_attempts", self.cull_min_attempts, 1, 100000)
+        _in("cull_min_found_ratio", self.cull_min_found_ratio, 0.0, 1.0)

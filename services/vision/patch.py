@@ -1,0 +1,615 @@
+"""PTAM's PatchFinder: find a map point's keyframe patch in a new image (used by the tracker and the mapper).
+
+A map point carries an 8x8 patch from its source keyframe (level `source_level`, centred on `source_uv`). To find it
+in a target view:
+
+1. `warp_matrix`: the affine map A = d(target level-0 px) / d(source level-0 px) at the point, through the patch
+   plane (point + `normal_world`): pixels half a pixel left/right/up/down of `source_uv` are back-projected onto the
+   plane in the source keyframe and projected into the target (a central difference over one pixel; PTAM uses the
+   one-sided version through its pre-computed `v3PixelRight_W` / `v3PixelDown_W`).
+2. `search_level`: PTAM's choice of the target pyramid level L, where the template is about as sharp as the image:
+   with A_S = A * 2^source_level (target level-0 px per source-level px), the L whose det(A_S) / 4^L is closest to
+   1 in ratio (|log|; PTAM steps up while det > 3). Warps left with a ratio outside [0.25, 3] at the chosen level are
+   rejected, as PTAM does (too near, too far, reflected or degenerate).
+3. The template: an 8x8 patch (plus a one-pixel border for its gradient) sampled bilinearly from the source level
+   through A_S^-1 * 2^L (target level-L px -> source level px), centred so that template offset (0, 0) is the
+   point. Template pixel (i, j) sits at offset (j - 4, i - 4), so a candidate at integer position c compares with the
+   target pixels c + {-4..3}^2 and a match at c means the point is at c, exactly (no half-pixel shift).
+4. Search: every FAST corner of the target level within the radius of the predicted position is scored by the
+   zero-mean SSD (`zmssd`). The best must score below `max_score` (per pixel).
+5. Ambiguity (ratio) test: the best must also be clearly better than the best candidate at least
+   `MIN_SEPARATION_LEVEL_PX` away from it: best < AMBIGUITY_RATIO * second (squared scores). Repeated texture (a
+   radiator, book spines, tiles) produces several near-equal minima inside the search disc; such points are reported
+   as not found rather than matched to whichever copy happens to score lowest, which would corrupt the map through
+   the mapper's epipolar search and bias the pose. This only guards against copies inside the search radius; a
+   repeat farther than the prediction error is not ambiguous at all (and if the prior is off by a whole period the
+   Tukey estimator must reject the resulting outliers).
+6. Sub-pixel refinement: PTAM's IterateSubPix, inverse-compositional Gauss-Newton on a 2-D translation plus a
+   brightness offset (mean difference): the Jacobian [dT/dx, dT/dy, 1] of the *template* is fixed, so the 3x3
+   Hessian is inverted once per point, and each iteration is one bilinear resample of the target. Converged when
+   the step is below `SUBPIX_STEP_TOL_LEVEL_PX`; a point that does not converge within `SUBPIX_ITERATIONS` or drifts
+   more than `SUBPIX_MAX_SHIFT_LEVEL_PX` from its corner is returned with `subpixel=False` (the tracker drops it in
+   the fine stage, as PTAM does). Chosen over forward-additive GN (image gradients re-sampled each iteration) because
+   it costs half as much per iteration for the same accuracy on these 8x8 patches (both < 0.05 px on noisy renders).
+   If no FAST corner lies within the radius the point is not found (PTAM's behaviour: the corner is the evidence).
+
+Two paths with identical results: `find_point` (one point, plain loops, the reference) and `find_points` (batched
+numpy: all templates by one vectorised bilinear gather, all (point, candidate) ZMSSDs as array operations, the
+sub-pixel iterations vectorised over the points still iterating). `find_points_arrays` is the array-valued form the
+tracker uses (no per-point Python objects).
+
+Conventions: level-0 pixels, pixel-centre convention (camera.py); level-L coordinates per features.py.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from services.vision.features import Corners, level_to_zero, zero_to_level
+from services.vision.map import Camera, Keyframe, MapPoint
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+BoolArray = npt.NDArray[np.bool_]
+Image = npt.NDArray[np.uint8]
+
+PATCH_SIZE = 8  # [px] template side (PTAM: 8x8)
+PATCH_HALF = 4  # template pixel (4, 4) is offset (0, 0)
+PATCH_PIXELS = PATCH_SIZE * PATCH_SIZE
+DEFAULT_MAX_SCORE = 500.0  # [grey level^2 per pixel] accept a ZMSSD up to this (RMS residual ~22 grey levels)
+AMBIGUITY_RATIO = 0.75  # best ZMSSD must be < this x the best ZMSSD of a distinct candidate
+MIN_SEPARATION_LEVEL_PX = 2.0  # [level px] candidates nearer than this to the best count as the same feature
+SUBPIX_ITERATIONS = 10
+SUBPIX_STEP_TOL_LEVEL_PX = 0.03  # [level px] converged when a Gauss-Newton step is smaller
+SUBPIX_MAX_SHIFT_LEVEL_PX = 2.0  # [level px] a refinement moving farther from its corner has failed
+MIN_WARP_RATIO = 0.25  # PTAM: reject warps whose det / 4^L at the search level is outside [0.25, 3]
+MAX_WARP_RATIO = 3.0
+
+# Template offsets (target level px) with a one-pixel border: -5..4; the 8x8 core is -4..3.
+_OFFS10 = np.arange(-PATCH_HALF - 1, PATCH_HALF + 1, dtype=np.float64)
+_DX10, _DY10 = np.meshgrid(_OFFS10, _OFFS10)  # (10, 10): [i, j] -> (dx = j - 5, dy = i - 5)
+_OFFS8 = np.arange(-PATCH_HALF, PATCH_HALF, dtype=np.int64)
+_DX8, _DY8 = np.meshgrid(_OFFS8, _OFFS8)
+_DX8F, _DY8F = _DX8.ravel().astype(np.float64), _DY8.ravel().astype(np.float64)
+_DX8I, _DY8I = _DX8.ravel(), _DY8.ravel()
+
+
+@dataclass
+class Match:
+    """A found patch: position in the target (level-0 px), the level it was found at, and its scores."""
+
+    uv: FloatArray  # (2,) level-0 px
+    level: int
+    score: float  # ZMSSD per pixel of the best candidate [grey level^2]
+    second_score: float  # per pixel, best distinct other candidate (inf if none)
+    subpixel: bool  # the sub-pixel refinement converged
+
+
+@dataclass
+class MatchArrays:
+    """`find_points_arrays` output, one row per query point (rows with found=False hold NaN / -1)."""
+
+    found: BoolArray  # (N,) a corner passed the score and ambiguity tests
+    uv: FloatArray  # (N, 2) level-0 px (refined where subpixel)
+    level: IntArray  # (N,) search level, -1 where the warp was rejected / not visible
+    score: FloatArray  # (N,) per pixel
+    second_score: FloatArray  # (N,) per pixel
+    subpixel: BoolArray  # (N,)
+
+
+# --- scores and warps -----------------------------------------------------------------------------------------------
+
+
+def zmssd(a: npt.ArrayLike, b: npt.ArrayLike) -> float:
+    """Zero-mean sum of squared differences of two equal-shaped patches (sum, not per pixel)."""
+    x = np.asarray(a, dtype=np.float64)
+    y = np.asarray(b, dtype=np.float64)
+    if x.shape != y.shape:
+        raise ValueError(f"patch shapes differ: {x.shape} vs {y.shape}")
+    d = (x - x.mean()) - (y - y.mean())
+    return float(np.sum(d * d))
+
+
+def _plane_hits(
+    kf_T_world_cam: FloatArray, camera: Camera, uv: FloatArray, p_world: FloatArray, n_world: FloatArray
+) -> FloatArray:
+    """Back-project level-0 pixels uv (N, 2) of a keyframe onto the planes (p_world, n_world) (N, 3) -> (N, 3)."""
+    rays_cam = camera.unproject_rays(uv)
+    R, c = kf_T_world_cam[:3, :3], kf_T_world_cam[:3, 3]
+    rays = rays_cam @ R.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.einsum("ij,ij->i", n_world, p_world - c) / np.einsum("ij,ij->i", n_world, rays)
+    out: FloatArray = c + s[:, None] * rays
+    return out
+
+
+def warp_matrices(
+    p_world: FloatArray,
+    normal_world: FloatArray,
+    source_uv: FloatArray,
+    source_T_world_cam: FloatArray,
+    source_camera: Camera,
+    T_cam_world: FloatArray,
+    camera: Camera,
+) -> FloatArray:
+    """Vectorised `warp_matrix` for points from one source keyframe: (N, 2, 2), NaN where undefined."""
+    n = len(p_world)
+    h = np.array([[0.5, 0.0], [-0.5, 0.0], [0.0, 0.5], [0.0, -0.5]])
+    uv4 = (source_uv[:, None, :] + h[None, :, :]).reshape(-1, 2)
+    X = _plane_hits(source_T_world_cam, source_camera, uv4, np.repeat(p_world, 4, 0), np.repeat(normal_world, 4, 0))
+    Xc = X @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+    uv_t, valid = camera.project_valid(Xc)
+    uv_t[~valid] = np.nan
+    q = uv_t.reshape(n, 4, 2)
+    A = np.empty((n, 2, 2))
+    A[:, :, 0] = q[:, 0] - q[:, 1]
+    A[:, :, 1] = q[:, 2] - q[:, 3]
+    return A
+
+
+def warp_matrix(point: MapPoint, source: Keyframe, T_cam_world: FloatArray, camera: Camera) -> FloatArray:
+    """d(level-0 px in the target view) / d(level-0 px in the source keyframe) at the point, (2, 2), through the
+    patch plane (see the module docstring). NaN if a corner pixel misses the plane or falls behind the target."""
+    A = warp_matrices(
+        point.p_world[None, :],
+        point.normal_world[None, :],
+        point.source_uv[None, :],
+        source.T_world_cam,
+        source.camera,
+        np.asarray(T_cam_world, dtype=np.float64),
+        camera,
+    )
+    out: FloatArray = A[0]
+    return out
+
+
+def _levels_from_det(det: FloatArray, n_levels: int) -> tuple[IntArray, BoolArray]:
+    """Search levels and validity from det(A_S) (N,)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lg = np.log2(np.where(det > 0, det, np.nan)) / 2.0
+    lvl = np.clip(np.rint(np.nan_to_num(lg, nan=0.0)), 0, n_levels - 1).astype(np.int64)
+    ratio = det / np.power(4.0, lvl)
+    ok = np.isfinite(det) & (det > 0) & (ratio >= MIN_WARP_RATIO) & (ratio <= MAX_WARP_RATIO)
+    return lvl, ok
+
+
+def search_level(A: npt.ArrayLike, n_levels: int, source_level: int = 0) -> int:
+    """PTAM's search level for warp A = d(target level-0 px)/d(source level-0 px): with A_S = A * 2^source_level,
+    the level L in [0, n_levels) where det(A_S) / 4^L is closest to 1 (in ratio). Returns -1 for a warp PTAM rejects
+    (det <= 0, NaN, or det / 4^L outside [0.25, 3] at the chosen level)."""
+    M = np.asarray(A, dtype=np.float64).reshape(2, 2) * float(1 << source_level)
+    det = np.array([M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]])
+    lvl, ok = _levels_from_det(det, n_levels)
+    return int(lvl[0]) if bool(ok[0]) else -1
+
+
+# --- sampling --------------------------------------------------------------------------------------------------------
+
+
+def _bilinear(img: Image, x: FloatArray, y: FloatArray) -> FloatArray:
+    """Bilinear samples of `img` at (x, y) (any equal shapes); the caller keeps them within [0, w-1] x [0, h-1]."""
+    h, w = img.shape
+    x0 = np.clip(np.floor(x).astype(np.int64), 0, w - 2)
+    y0 = np.clip(np.floor(y).astype(np.int64), 0, h - 2)
+    fx = x - x0
+    fy = y - y0
+    flat = img.reshape(-1)
+    i = y0 * w + x0
+    a = flat[i].astype(np.float64)
+    b = flat[i + 1]
+    c = flat[i + w]
+    d = flat[i + w + 1]
+    top = a + fx * (b - a)
+    bot = c + fx * (d - c)
+    out: FloatArray = top + fy * (bot - top)
+    return out
+
+
+def _inside(x: FloatArray, y: FloatArray, shape: tuple[int, ...], margin: float = 0.0) -> BoolArray:
+    h, w = shape[0], shape[1]
+    out: BoolArray = (x >= margin) & (x <= w - 1 - margin) & (y >= margin) & (y <= h - 1 - margin)
+    return out
+
+
+def _template_gradients(t10: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """(..., 10, 10) bordered templates -> 8x8 core, d/dx, d/dy (each (..., 64))."""
+    core = t10[..., 1:9, 1:9]
+    gx = 0.5 * (t10[..., 1:9, 2:10] - t10[..., 1:9, 0:8])
+    gy = 0.5 * (t10[..., 2:10, 1:9] - t10[..., 0:8, 1:9])
+    sh = (*t10.shape[:-2], PATCH_PIXELS)
+    return core.reshape(sh), gx.reshape(sh), gy.reshape(sh)
+
+
+# --- the reference, one point at a time ---------------------------------------------------------------------------
+
+
+def _subpix_single(img: Image, t10: FloatArray, p0: FloatArray) -> tuple[FloatArray, bool]:
+    core, gx, gy = _template_gradients(t10)
+    J = np.stack([gx, gy, np.ones(PATCH_PIXELS)], axis=1)  # (64, 3)
+    H = J.T @ J
+    if abs(np.linalg.det(H)) < 1e-9:
+        return p0.copy(), False
+    Hinv = np.linalg.inv(H)
+    p = p0.astype(np.float64).copy()
+    xs, ys = p[0] + _DX8F, p[1] + _DY8F
+    if not np.all(_inside(xs, ys, img.shape)):
+        return p0.copy(), False
+    c = float(_bilinear(img, xs, ys).mean() - core.mean())
+    for _ in range(SUBPIX_ITERATIONS):
+        xs, ys = p[0] + _DX8F, p[1] + _DY8F
+        if not np.all(_inside(xs, ys, img.shape)):
+            return p0.copy(), False
+        r = _bilinear(img, xs, ys) - core - c
+        step = Hinv @ (J.T @ r)
+        p -= step[:2]
+        c += float(step[2])
+        if float(np.hypot(p[0] - p0[0], p[1] - p0[1])) > SUBPIX_MAX_SHIFT_LEVEL_PX:
+            return p0.copy(), False
+        if float(np.hypot(step[0], step[1])) < SUBPIX_STEP_TOL_LEVEL_PX:
+            return p, True
+    return p0.copy(), False
+
+
+def find_point(
+    point: MapPoint,
+    source: Keyframe,
+    target_pyramid: Sequence[Image],
+    target_corners: Sequence[Corners],
+    T_cam_world_target: FloatArray,
+    camera_target: Camera,
+    radius_px: float,
+    uv_pred: FloatArray | None = None,
+    max_score: float = DEFAULT_MAX_SCORE,
+    *,
+    subpixel: bool = True,
+) -> Match | None:
+    """Find one map point in the target image (see the module docstring for the steps).
+
+    radius_px: search radius in level-0 px around `uv_pred` (default: the point projected with T_cam_world_target).
+    max_score: largest accepted ZMSSD per pixel [grey level^2]. Returns None when the point is not visible, its warp
+    is rejected, no FAST corner lies in the radius, the best score is too high, or the best is ambiguous."""
+    T = np.asarray(T_cam_world_target, dtype=np.float64)
+    n_levels = min(len(target_pyramid), len(target_corners))
+    if uv_pred is None:
+        pc = T[:3, :3] @ point.p_world + T[:3, 3]
+        uvp, valid = camera_target.project_valid(pc[None, :])
+        if not valid[0]:
+            return None
+        uv_pred = uvp[0]
+    A = warp_matrix(point, source, T, camera_target)
+    if not np.all(np.isfinite(A)):
+        return None
+    L = search_level(A, n_levels, point.source_level)
+    if L < 0:
+        return None
+    S = point.source_level
+    M = np.linalg.inv(A * float(1 << S)) * float(1 << L)  # target level-L px -> source level-S px
+    src_img = source.pyramid[S]
+    c_src = zero_to_level(point.source_uv, S)
+    sx = c_src[0] + M[0, 0] * _DX10 + M[0, 1] * _DY10
+    sy = c_src[1] + M[1, 0] * _DX10 + M[1, 1] * _DY10
+    if not np.all(_inside(sx, sy, src_img.shape)):
+        return None
+    t10 = _bilinear(src_img, sx, sy)
+    tmpl = t10[1:9, 1:9]
+
+    img = target_pyramid[L]
+    h, w = img.shape
+    centre = zero_to_level(np.asarray(uv_pred, dtype=np.float64), L)
+    r_l = radius_px / float(1 << L)
+    cands: list[tuple[float, np.ndarray]] = []
+    for c in target_corners[L].uv:
+        if (c[0] - centre[0]) ** 2 + (c[1] - centre[1]) ** 2 > r_l * r_l:
+            continue
+        cx, cy = round(float(c[0])), round(float(c[1]))
+        if cx - PATCH_HALF < 0 or cy - PATCH_HALF < 0 or cx + PATCH_HALF > w or cy + PATCH_HALF > h:
+            continue
+        patch = img[cy - PATCH_HALF : cy + PATCH_HALF, cx - PATCH_HALF : cx + PATCH_HALF]
+        cands.append((zmssd(tmpl, patch), np.array([float(cx), float(cy)])))
+    if not cands:
+        return None
+    best_i = min(range(len(cands)), key=lambda i: cands[i][0])
+    best, best_pos = cands[best_i]
+    second = math.inf
+    for s, pos in cands:
+        if float(np.hypot(*(pos - best_pos))) >= MIN_SEPARATION_LEVEL_PX:
+            second = min(second, s)
+    if best > max_score * PATCH_PIXELS or not best < AMBIGUITY_RATIO * second:
+        return None
+    pos, ok = _subpix_single(img, t10, best_pos) if subpixel else (best_pos, False)
+    return Match(
+        uv=level_to_zero(pos, L),
+        level=L,
+        score=best / PATCH_PIXELS,
+        second_score=second / PATCH_PIXELS,
+        subpixel=ok,
+    )
+
+
+# --- the batched path -------------------------------------------------------------------------------------------------
+
+
+def _sorted_corners(corners: Corners) -> tuple[FloatArray, FloatArray]:
+    """Integer corner positions sorted by row: (x (M,), y (M,))."""
+    uv = np.rint(np.asarray(corners.uv, dtype=np.float64).reshape(-1, 2))
+    order = np.argsort(uv[:, 1], kind="stable")
+    return uv[order, 0], uv[order, 1]
+
+
+def find_points_arrays(
+    p_world: FloatArray,
+    normal_world: FloatArray,
+    source_level: IntArray,
+    source_uv: FloatArray,
+    source_kf: IntArray,
+    sources: dict[int, Keyframe],
+    target_pyramid: Sequence[Image],
+    target_corners: Sequence[Corners],
+    T_cam_world_target: FloatArray,
+    camera_target: Camera,
+    radius_px: float | FloatArray,
+    uv_pred: FloatArray | None = None,
+    max_score: float = DEFAULT_MAX_SCORE,
+    *,
+    subpixel: bool = True,
+    allowed_levels: tuple[int, int] | None = None,
+    sorted_corners: Sequence[tuple[FloatArray, FloatArray]] | None = None,
+) -> MatchArrays:
+    """Batched patch search on point arrays (N rows): the tracker's entry point; same results as `find_point`.
+
+    radius_px: level-0 radius, scalar or (N,). allowed_levels (lo, hi): only search points whose search level is in
+    [lo, hi] (the tracker's coarse stage); others are returned not found with their level. sorted_corners: the
+    per-level output of `_sorted_corners` if the caller caches it across calls on the same frame."""
+    T = np.asarray(T_cam_world_target, dtype=np.float64)
+    n = len(p_world)
+    n_levels = min(len(target_pyramid), len(target_corners))
+    out = MatchArrays(
+        found=np.zeros(n, bool),
+        uv=np.full((n, 2), np.nan),
+        level=np.full(n, -1, np.int64),
+        score=np.full(n, np.nan),
+        second_score=np.full(n, np.nan),
+        subpixel=np.zeros(n, bool),
+    )
+    if n == 0:
+        return out
+    pc = p_world @ T[:3, :3].T + T[:3, 3]
+    if uv_pred is None:
+        uvp, vis = camera_target.project_valid(pc)
+    else:
+        uvp = np.asarray(uv_pred, dtype=np.float64).reshape(n, 2)
+        vis = np.isfinite(uvp).all(axis=1)
+    radius = np.broadcast_to(np.asarray(radius_px, dtype=np.float64), (n,))
+
+    # Warps, grouped by source keyframe.
+    A = np.full((n, 2, 2), np.nan)
+    for kid in np.unique(source_kf):
+        sel = np.flatnonzero(source_kf == kid)
+        kf = sources[int(kid)]
+        A[sel] = warp_matrices(
+            p_world[sel], normal_world[sel], source_uv[sel], kf.T_world_cam, kf.camera, T, camera_target
+        )
+    scale_s = np.power(2.0, source_level)
+    AS = A * scale_s[:, None, None]
+    det = AS[:, 0, 0] * AS[:, 1, 1] - AS[:, 0, 1] * AS[:, 1, 0]
+    lvl, ok = _levels_from_det(det, n_levels)
+    ok &= vis
+    out.level[ok] = lvl[ok]
+    if allowed_levels is not None:
+        ok &= (lvl >= allowed_levels[0]) & (lvl <= allowed_levels[1])
+    idx = np.flatnonzero(ok)
+    if len(idx) == 0:
+        return out
+
+    # Templates: M = inv(A_S) * 2^L maps target level-L offsets to source level-S offsets.
+    a, b, c, d = AS[idx, 0, 0], AS[idx, 0, 1], AS[idx, 1, 0], AS[idx, 1, 1]
+    sc = np.power(2.0, lvl[idx]) / det[idx]
+    m00, m01, m10, m11 = d * sc, -b * sc, -c * sc, a * sc
+    csrc = (source_uv[idx] + 0.5) / scale_s[idx, None] - 0.5
+    sx = csrc[:, 0, None, None] + m00[:, None, None] * _DX10 + m01[:, None, None] * _DY10
+    sy = csrc[:, 1, None, None] + m10[:, None, None] * _DX10 + m11[:, None, None] * _DY10
+    t10 = np.empty((len(idx), PATCH_SIZE + 2, PATCH_SIZE + 2))
+    tm_ok = np.zeros(len(idx), bool)
+    key = source_kf[idx] * 16 + source_level[idx]
+    for k in np.unique(key):
+        g = np.flatnonzero(key == k)
+        kf = sources[int(k // 16)]
+        img_s = kf.pyramid[int(k % 16)]
+        inside = _inside(sx[g], sy[g], img_s.shape).all(axis=(1, 2))
+        gi = g[inside]
+        tm_ok[gi] = True
+        t10[gi] = _bilinear(img_s, sx[gi], sy[gi])
+    idx, t10 = idx[tm_ok], t10[tm_ok]
+    if len(idx) == 0:
+        return out
+    core, gx, gy = _template_gradients(t10)
+    core_zm = core - core.mean(axis=1, keepdims=True)
+
+    # Candidates and ZMSSD per level.
+    levels_here = lvl[idx]
+    centres = (uvp[idx] + 0.5) / np.power(2.0, levels_here)[:, None] - 0.5
+    r_l = radius[idx] / np.power(2.0, levels_here)
+    best = np.full(len(idx), np.inf)
+    second = np.full(len(idx), np.inf)
+    best_pos = np.zeros((len(idx), 2))
+    for L in np.unique(levels_here):
+        L = int(L)
+        rows = np.flatnonzero(levels_here == L)
+        xs, ys = sorted_corners[L] if sorted_corners is not None else _sorted_corners(target_corners[L])
+        if len(xs) == 0:
+            continue
+        img = target_pyramid[L]
+        h, w = img.shape
+        cy, cx, rr = centres[rows, 1], centres[rows, 0], r_l[rows]
+        lo = np.searchsorted(ys, cy - rr, side="left")
+        hi = np.searchsorted(ys, cy + rr, side="right")
+        cnt = hi - lo
+        total = int(cnt.sum())
+        if total == 0:
+            continue
+        pr = np.repeat(np.arange(len(rows)), cnt)
+        starts = np.repeat(np.cumsum(cnt) - cnt, cnt)
+        ci = np.repeat(lo, cnt) + (np.arange(total) - starts)
+        qx, qy = xs[ci], ys[ci]
+        keep = ((qx - cx[pr]) ** 2 + (qy - cy[pr]) ** 2 <= rr[pr] ** 2) & (
+            (qx >= PATCH_HALF) & (qy >= PATCH_HALF) & (qx <= w - PATCH_HALF) & (qy <= h - PATCH_HALF)
+        )
+        pr, qx, qy = pr[keep], qx[keep], qy[keep]
+        if len(pr) == 0:
+            continue
+        flat = img.reshape(-1)
+        lin = (qy.astype(np.int64) * w + qx.astype(np.int64))[:, None] + (_DY8I * w + _DX8I)[None, :]
+        patches = flat[lin].astype(np.float64)
+        patches -= patches.mean(axis=1, keepdims=True)
+        diff = patches - core_zm[rows[pr]]
+        scores = np.einsum("ij,ij->i", diff, diff)
+        # Best per point: sort by (point, score).
+        order = np.lexsort((scores, pr))
+        pr_s, sc_s = pr[order], scores[order]
+        first = np.r_[True, pr_s[1:] != pr_s[:-1]]
+        bi = order[first]
+        bp = pr[bi]
+        best[rows[bp]] = scores[bi]
+        best_pos[rows[bp], 0] = qx[bi]
+        best_pos[rows[bp], 1] = qy[bi]
+        # Second: best among candidates at least MIN_SEPARATION from the best one.
+        bx, by = best_pos[rows[pr], 0], best_pos[rows[pr], 1]
+        far = (qx - bx) ** 2 + (qy - by) ** 2 >= MIN_SEPARATION_LEVEL_PX**2
+        sec = np.full(len(rows), np.inf)
+        np.minimum.at(sec, pr[far], scores[far])
+        second[rows] = sec
+        del sc_s
+
+    accept = (best <= max_score * PATCH_PIXELS) & (best < AMBIGUITY_RATIO * second)
+    rows_found = np.flatnonzero(accept)
+    gi = idx[rows_found]
+    out.found[gi] = True
+    out.score[gi] = best[rows_found] / PATCH_PIXELS
+    out.second_score[gi] = second[rows_found] / PATCH_PIXELS
+    pos = best_pos[rows_found].copy()
+    conv = np.zeros(len(rows_found), bool)
+    if subpixel and len(rows_found):
+        for L in np.unique(levels_here[rows_found]):
+            sel = np.flatnonzero(levels_here[rows_found] == L)
+            r = rows_found[sel]
+            p_ref, ok_ref = _subpix_batch(target_pyramid[int(L)], core[r], gx[r], gy[r], best_pos[r])
+            pos[sel] = p_ref
+            conv[sel] = ok_ref
+    lv = levels_here[rows_found]
+    out.uv[gi] = (pos + 0.5) * np.power(2.0, lv)[:, None] - 0.5
+    out.subpixel[gi] = conv
+    return out
+
+
+def _subpix_batch(
+    img: Image, core: FloatArray, gx: FloatArray, gy: FloatArray, p0: FloatArray
+) -> tuple[FloatArray, BoolArray]:
+    """Vectorised `_subpix_single` over K points: templates (K, 64) and gradients, start positions (K, 2)."""
+    k = len(p0)
+    H = np.empty((k, 3, 3))
+    H[:, 0, 0] = np.einsum("ij,ij->i", gx, gx)
+    H[:, 0, 1] = H[:, 1, 0] = np.einsum("ij,ij->i", gx, gy)
+    H[:, 1, 1] = np.einsum("ij,ij->i", gy, gy)
+    H[:, 0, 2] = H[:, 2, 0] = gx.sum(axis=1)
+    H[:, 1, 2] = H[:, 2, 1] = gy.sum(axis=1)
+    H[:, 2, 2] = PATCH_PIXELS
+    good = np.abs(np.linalg.det(H)) >= 1e-9
+    Hinv = np.zeros_like(H)
+    Hinv[good] = np.linalg.inv(H[good])
+    p = p0.astype(np.float64).copy()
+    xs, ys = p[:, 0, None] + _DX8F, p[:, 1, None] + _DY8F
+    good &= _inside(xs, ys, img.shape).all(axis=1)
+    c = np.zeros(k)
+    g0 = np.flatnonzero(good)
+    c[g0] = _bilinear(img, xs[g0], ys[g0]).mean(axis=1) - core[g0].mean(axis=1)
+    conv = np.zeros(k, bool)
+    active = good.copy()
+    for _ in range(SUBPIX_ITERATIONS):
+        a = np.flatnonzero(active)
+        if len(a) == 0:
+            break
+        xs, ys = p[a, 0, None] + _DX8F, p[a, 1, None] + _DY8F
+        ins = _inside(xs, ys, img.shape).all(axis=1)
+        active[a[~ins]] = False
+        a, xs, ys = a[ins], xs[ins], ys[ins]
+        r = _bilinear(img, xs, ys) - core[a] - c[a, None]
+        jr = np.stack([np.einsum("ij,ij->i", gx[a], r), np.einsum("ij,ij->i", gy[a], r), r.sum(axis=1)], axis=1)
+        step = np.einsum("ijk,ik->ij", Hinv[a], jr)
+        p[a] -= step[:, :2]
+        c[a] += step[:, 2]
+        moved = np.hypot(p[a, 0] - p0[a, 0], p[a, 1] - p0[a, 1]) > SUBPIX_MAX_SHIFT_LEVEL_PX
+        active[a[moved]] = False
+        done = ~moved & (np.hypot(step[:, 0], step[:, 1]) < SUBPIX_STEP_TOL_LEVEL_PX)
+        conv[a[done]] = True
+        active[a[done]] = False
+    p[~conv] = p0[~conv]
+    return p, conv
+
+
+def point_arrays(
+    points: Sequence[MapPoint],
+) -> tuple[FloatArray, FloatArray, IntArray, FloatArray, IntArray]:
+    """(p_world (N,3), normal_world (N,3), source_level (N,), source_uv (N,2), source_kf (N,)) of map points."""
+    if len(points) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0, np.int64)
+    return (
+        np.array([p.p_world for p in points], dtype=np.float64),
+        np.array([p.normal_world for p in points], dtype=np.float64),
+        np.array([p.source_level for p in points], dtype=np.int64),
+        np.array([p.source_uv for p in points], dtype=np.float64),
+        np.array([p.source_kf for p in points], dtype=np.int64),
+    )
+
+
+def find_points(
+    points: Sequence[MapPoint],
+    sources: dict[int, Keyframe],
+    target_pyramid: Sequence[Image],
+    target_corners: Sequence[Corners],
+    T_cam_world_target: FloatArray,
+    camera_target: Camera,
+    radius_px: float,
+    uv_pred: FloatArray | None = None,
+    max_score: float = DEFAULT_MAX_SCORE,
+    *,
+    subpixel: bool = True,
+) -> list[Match | None]:
+    """Batched `find_point` over many points (sources: keyframe id -> Keyframe for every point's source_kf);
+    uv_pred: (N, 2) level-0 predictions or None (project). Same results as calling `find_point` per point."""
+    pw, nw, sl, su, sk = point_arrays(points)
+    res = find_points_arrays(
+        pw,
+        nw,
+        sl,
+        su,
+        sk,
+        sources,
+        target_pyramid,
+        target_corners,
+        T_cam_world_target,
+        camera_target,
+        radius_px,
+        uv_pred,
+        max_score,
+        subpixel=subpixel,
+    )
+    out: list[Match | None] = []
+    for i in range(len(points)):
+        if not res.found[i]:
+            out.append(None)
+            continue
+        out.append(
+            Match(
+                uv=res.uv[i].copy(),
+                level=int(res.level[i]),
+                score=float(res.score[i]),
+                second_score=float(res.second_score[i]),
+                subpixel=bool(res.subpixel[i]),
+            )
+        )
+    return out
