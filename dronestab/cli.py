@@ -273,6 +273,26 @@ def cmd_fusion(args: argparse.Namespace) -> int:
         return run_fusion(cfg, bus, duration_s=args.duration, stop=stop)
 
 
+def cmd_vision(args: argparse.Namespace) -> int:
+    from dronestab.bus import Bus
+    from services.vision.service import SERVICE_NAME, mapper_argv_for, run_vision
+
+    opts = _bus_options(args)
+    mapper = None if args.no_mapper else mapper_argv_for(tuple(args.connect or ()), args.drone_id)
+    stop = _stop_event()
+    with Bus.open(opts, args.drone_id, SERVICE_NAME) as bus:  # type: ignore[arg-type]
+        return run_vision(bus, duration_s=args.duration, stop=stop, mapper_argv=mapper)
+
+
+def cmd_vision_mapper(args: argparse.Namespace) -> int:
+    from dronestab.bus import Bus
+    from services.vision.service import MAPPER_NAME, run_mapper
+
+    stop = _stop_event()
+    with Bus.open(_bus_options(args), args.drone_id, MAPPER_NAME) as bus:  # type: ignore[arg-type]
+        return run_mapper(bus, duration_s=args.duration, stop=stop)
+
+
 def cmd_fusion_identify(args: argparse.Namespace) -> int:
     from services.fusion.config import FusionConfig
     from services.fusion.identify import run
@@ -433,7 +453,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.set_defaults(func=cmd_sim)
 
     control = sub.add_parser("control", help="the control service: hold, goto, map-initialisation manoeuvre (PID)")
-    control.add_argument("--rate-hz", type=float, default=30.0, help="[Hz] control rate, 5-100 (default 30)")
+    control.add_argument("--rate-hz", type=float, default=50.0, help="[Hz] control rate, 5-100 (default 50)")
     control.add_argument(
         "--no-require-map", action="store_true", help="allow hold/goto on navdata alone (before ops/init)"
     )
@@ -461,6 +481,17 @@ def build_parser() -> argparse.ArgumentParser:
     ident.add_argument("--toml", type=Path, metavar="OUT.toml", help="also write the [fusion] snippet here")
     ident.add_argument("--fusion-config", type=Path, metavar="FILE.toml", help="command scaling to assume")
     ident.set_defaults(func=cmd_fusion_identify)
+
+    vis = sub.add_parser("vision", help="the visual tracker (and the mapper process it starts): video → vision/pose")
+    vis.add_argument("--duration", type=float, help="[s] stop after this long")
+    vis.add_argument("--no-mapper", action="store_true", help="do not start the mapper process (run it yourself)")
+    _add_bus_args(vis)
+    vis.set_defaults(func=cmd_vision)
+    vis_sub = vis.add_subparsers(dest="vision_command", metavar="SUBCOMMAND")
+    vmap = vis_sub.add_parser("mapper", help="the mapper process: keyframes → map, bundle adjustment in GTSAM")
+    vmap.add_argument("--duration", type=float, help="[s] stop after this long")
+    _add_bus_args(vmap)
+    vmap.set_defaults(func=cmd_vision_mapper)
 
     ctl_p = sub.add_parser("ctl", help="operator requests: takeoff, land, emergency, trim, goto, status, ...")
     ctl_p.add_argument(

@@ -28,4 +28,7 @@ class LinkStatus(Message, frozen=True, kw_only=True):
     hover_fallbacks: Annotated[int, doc("sender ticks that sent hover because the command was stale/absent")] = 0
     commands_rejected: Annotated[int, doc("control/command messages rejected (bad payload)")] = 0
     clock_offset_ns: Annotated[int, doc("[ns] estimated bus_clock - drone_clock")] = 0
+    command_send_latency_ms: Annotated[
+        float | None, doc("[ms] median control/command publication (t_pub_ns) to its first PCMD sent, last 512")
+    ] = None
     last_error: Annotated[str, doc("last error seen, empty if none")] = ""

@@ -1,0 +1,296 @@
+"""The tracker process's core, without the bus: frames in, `vision/pose` and keyframe candidates out.
+
+`TrackerCore` owns the tracker, its mirror of the mapper's map and the images of the keyframes it sent, and the
+paper's map initialisation as a small state machine driven by `ops/keyframe`:
+
+- no map: the first request takes keyframe 1 (`reason="init1"`) and remembers the gravity direction (navdata roll
+  and pitch through the camera mount; the map's yaw is 0 at keyframe 1) and the filter's position;
+- the drone moves a known baseline (the operator, or the control's init maneuver: 10 cm to the right);
+- the second request takes keyframe 2 (`reason="init2"`): its `T_map_cam` carries the baseline — the filter's
+  displacement between the two keyframes when the fusion state is there and moved more than `min_baseline_m`,
+  else the configured `default_baseline_m` — and the mapper initialises the map from the two images (five-point
+  essential matrix, triangulation, the baseline fixes the scale). The request's reply waits for the mapper's
+  answer (`MapUpdate.event` "init" or "init_failed" with the reason); a failed initialisation starts over;
+- with a map, every frame is tracked; a keyframe candidate goes to the mapper when the tracker wants one and the
+  previous candidate has arrived in the map (one in flight), and on request.
+
+Thread-safety: none here; the service calls it from one worker thread (and the ops handler under its lock).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from dronestab.rotations import rotation_world_body
+from schemas.fusion_state import FusionState
+from schemas.keyframe import KeyframeCandidate
+from schemas.map_update import MapUpdate
+from schemas.navdata import Navdata
+from schemas.vision_pose import VisionPose
+from services.vision.camera import R_BODY_CAM_ARDRONE2
+from services.vision.map import Camera, Keyframe, Map
+from services.vision.mapsync import apply_update, pose_msg
+from services.vision.se3 import make_pose
+from services.vision.tracker import Tracker, TrackResult
+
+log = logging.getLogger(__name__)
+
+FloatArray = npt.NDArray[np.float64]
+Image = npt.NDArray[np.uint8]
+
+
+@dataclass(frozen=True)
+class InitProcedure:
+    """Tunables of the two-keyframe initialisation (units in the names)."""
+
+    default_baseline_m: float = 0.10  # [m] 0.02-1: the paper's sideways move when the filter cannot measure it
+    min_baseline_m: float = 0.03  # [m] 0.005-0.5: a filter displacement below this is not trusted as the baseline
+    max_candidate_wait_s: float = 3.0  # [s] 0.5-30: a keyframe candidate not in the map after this is given up
+
+    def __post_init__(self) -> None:
+        if not 0.02 <= self.default_baseline_m <= 1.0:
+            raise ValueError(f"default_baseline_m {self.default_baseline_m} must be in [0.02, 1] m")
+        if not 0.005 <= self.min_baseline_m <= 0.5:
+            raise ValueError(f"min_baseline_m {self.min_baseline_m} must be in [0.005, 0.5] m")
+        if not 0.5 <= self.max_candidate_wait_s <= 30.0:
+            raise ValueError(f"max_candidate_wait_s {self.max_candidate_wait_s} must be in [0.5, 30] s")
+
+
+@dataclass
+class KeyframeOutcome:
+    """What an `ops/keyframe` request did: ok, a message, the candidate to send, and whether the reply must wait
+    for the mapper's initialisation answer."""
+
+    ok: bool
+    message: str
+    candidate: KeyframeCandidate | None = None
+    wait_for_init: bool = False
+
+
+@dataclass
+class _Frame:
+    image: Image
+    t_sample_ns: int
+    frame_number: int
+
+
+@dataclass
+class CoreStats:
+    frames: int = 0
+    tracked: int = 0
+    lost: int = 0
+    relocalised: int = 0
+    candidates: int = 0
+    map_updates: int = 0
+    init_failures: int = 0
+    dropped_points: int = 0
+    last_error: str = ""
+    stage_ms: dict[str, list[float]] = field(default_factory=dict)
+
+
+class TrackerCore:
+    """See the module docstring. `tracker_config` is a `TrackerConfig` (None: its defaults)."""
+
+    def __init__(self, camera: Camera, tracker_config: object | None = None, init: InitProcedure | None = None):
+        self.camera = camera
+        self.init_cfg = init or InitProcedure()
+        self.map = Map()
+        self.tracker = (
+            Tracker(self.map, camera, tracker_config) if tracker_config is not None else Tracker(self.map, camera)
+        )
+        self.store: dict[int, Keyframe] = {}  # keyframes this tracker made, with their pyramids
+        self.stats = CoreStats()
+        self.state: Literal["no_map", "init1", "waiting_init", "tracking"] = "no_map"
+        self.init_result: tuple[bool, str] | None = None  # the mapper's answer to the last init2
+        self._nav: Navdata | None = None
+        self._fusion: FusionState | None = None
+        self._frame: _Frame | None = None
+        self._p1: FloatArray | None = None  # filter position at keyframe 1 [m]
+        self._next_kf_id = 0
+        self._in_flight: tuple[int, float] | None = None  # (candidate id, monotonic time sent)
+        self._last_pose: TrackResult | None = None
+
+    # --- inputs ---------------------------------------------------------------------------------------------------
+    def on_navdata(self, nav: Navdata) -> None:
+        self._nav = nav
+
+    def on_fusion(self, st: FusionState) -> None:
+        self._fusion = st
+
+    def on_map(self, update: MapUpdate) -> None:
+        """Apply a mapper snapshot (any event); init answers end the `waiting_init` state."""
+        self.stats.map_updates += 1
+        if update.event == "init_failed":
+            self.stats.init_failures += 1
+            self.init_result = (False, update.message or "initialisation failed")
+            self.stats.last_error = self.init_result[1]
+            self.state = "no_map"
+            self._drop_init_keyframes()
+            return
+        self.stats.dropped_points += apply_update(self.map, update, self.store)
+        if self._in_flight is not None and self._in_flight[0] in self.map.keyframes:
+            self._in_flight = None
+        if update.event == "init" and self.state == "waiting_init":
+            self.init_result = (True, f"map initialised: {len(self.map.points)} points, {len(self.map.keyframes)} "
+                                      f"keyframes")  # fmt: skip
+            self.state = "tracking"
+            self._in_flight = None
+        elif update.event == "reset":
+            self.state = "no_map"
+
+    def _drop_init_keyframes(self) -> None:
+        for kid in list(self.store):
+            if kid not in self.map.keyframes:
+                del self.store[kid]
+
+    # --- frames ---------------------------------------------------------------------------------------------------
+    def on_frame(
+        self, image: Image, t_sample_ns: int, frame_number: int = 0
+    ) -> tuple[VisionPose, KeyframeCandidate | None]:
+        """Track one frame (when a map exists) and return its `vision/pose` and maybe a keyframe candidate."""
+        self.stats.frames += 1
+        self._frame = _Frame(image, t_sample_ns, frame_number)
+        if self.state != "tracking" or not self.map.points:
+            return self._lost_pose(t_sample_ns, frame_number), None
+        res = self.tracker.track(image, t_sample_ns, frame_number)
+        for k, v in res.timings.items():
+            self.stats.stage_ms.setdefault(k, []).append(v)
+        if res.quality == "lost":
+            self.stats.lost += 1
+        else:
+            self.stats.tracked += 1
+        if res.relocalised:
+            self.stats.relocalised += 1
+        candidate = None
+        if self._in_flight is not None and time.monotonic() - self._in_flight[1] > self.init_cfg.max_candidate_wait_s:
+            log.warning("keyframe candidate %d never reached the map: giving up on it", self._in_flight[0])
+            self.store.pop(self._in_flight[0], None)
+            self._in_flight = None
+        if res.keyframe_wanted and self._in_flight is None:
+            candidate = self._candidate(res.T_world_cam, "auto")
+        self._last_pose = res
+        return self._pose(res, t_sample_ns, frame_number), candidate
+
+    def _lost_pose(self, t_ns: int, frame_number: int) -> VisionPose:
+        scale = "initialising" if self.state in ("init1", "waiting_init") else "none"
+        return VisionPose(t_sample_ns=t_ns, frame_number=frame_number, quality="lost", scale_status=scale,
+                          reset_counter=self.map.reset_counter, map_version=self.map.version)  # fmt: skip
+
+    def _pose(self, res: TrackResult, t_ns: int, frame_number: int) -> VisionPose:
+        tracked: list[float] = []
+        found = res.found
+        if found is not None and len(found.uv):
+            arr = np.column_stack([found.uv, found.level.astype(np.float64), found.inlier.astype(np.float64)])
+            tracked = [float(v) for v in arr.ravel()]
+        cov = np.asarray(res.covariance, dtype=np.float64).reshape(36)
+        if not np.all(np.isfinite(cov)):
+            cov = np.diag([1.0, 1.0, 1.0, 0.1, 0.1, 0.1]).reshape(36)
+        return VisionPose(
+            t_sample_ns=t_ns,
+            frame_number=frame_number,
+            T_map_cam=pose_msg(res.T_world_cam),
+            covariance=[float(v) for v in cov],
+            quality=res.quality,
+            inliers=int(res.inliers),
+            attempted=int(res.attempted),
+            scale_status="metric" if self.map.scale_metric or self.state == "tracking" else "none",
+            relocalised=bool(res.relocalised),
+            reset_counter=self.map.reset_counter,
+            tracked=tracked,
+            map_version=self.map.version,
+            timings_ms={k: float(v) for k, v in res.timings.items()},
+        )
+
+    # --- keyframes ------------------------------------------------------------------------------------------------
+    def _candidate(self, T_world_cam: FloatArray, reason: str) -> KeyframeCandidate | None:
+        f = self._frame
+        if f is None:
+            return None
+        kid = max([self._next_kf_id, self.map._next_kf, *[k + 1 for k in self.store]])
+        self._next_kf_id = kid + 1
+        kf = self.tracker.make_keyframe(kid, f.image, T_world_cam, t_sample_ns=f.t_sample_ns,
+                                        frame_number=f.frame_number)  # fmt: skip
+        self.store[kid] = kf
+        self._in_flight = (kid, time.monotonic())
+        self.stats.candidates += 1
+        h, w = f.image.shape
+        return KeyframeCandidate(
+            t_sample_ns=f.t_sample_ns,
+            keyframe_id=kid,
+            frame_number=f.frame_number,
+            T_map_cam=pose_msg(T_world_cam),
+            width=w,
+            height=h,
+            image_gray=np.ascontiguousarray(f.image).tobytes(),
+            map_version=self.map.version,
+            reason=reason,
+        )
+
+    def gravity_rotation(self) -> FloatArray:
+        """R_world_cam at keyframe 1: navdata roll/pitch through the camera mount, yaw 0 (identity mount if no
+        navdata has arrived)."""
+        roll = self._nav.roll if self._nav is not None else 0.0
+        pitch = self._nav.pitch if self._nav is not None else 0.0
+        R: FloatArray = rotation_world_body(roll, pitch, 0.0) @ R_BODY_CAM_ARDRONE2
+        return R
+
+    def _filter_position(self) -> FloatArray | None:
+        st = self._fusion
+        if st is None:
+            return None
+        return np.array([st.state.x, st.state.y, st.state.z])
+
+    def request_keyframe(self) -> KeyframeOutcome:
+        """`ops/keyframe`: step the initialisation, or add a keyframe to an existing map."""
+        if self._frame is None:
+            return KeyframeOutcome(False, "no video frame has arrived yet")
+        if self.state == "waiting_init":
+            return KeyframeOutcome(False, "the map is being initialised: wait for it")
+        if self.state in ("no_map",):
+            self.store.clear()
+            R = self.gravity_rotation()
+            c = self._candidate(make_pose(R, np.zeros(3)), "init1")
+            assert c is not None
+            self._in_flight = None
+            self._p1 = self._filter_position()
+            self.state = "init1"
+            self.init_result = None
+            return KeyframeOutcome(True, "first keyframe taken: move the drone ~10 cm to the right, then request the "
+                                         "second keyframe", c)  # fmt: skip
+        if self.state == "init1":
+            R = self.gravity_rotation()
+            p2 = self._filter_position()
+            baseline = self.init_cfg.default_baseline_m
+            how = "the configured baseline"
+            if self._p1 is not None and p2 is not None:
+                d = float(np.linalg.norm(p2 - self._p1))
+                if d >= self.init_cfg.min_baseline_m:
+                    baseline, how = d, "the filter's displacement"
+            t = R @ np.array([baseline, 0.0, 0.0])  # camera x = right: the paper's sideways move
+            c = self._candidate(make_pose(R, t), "init2")
+            assert c is not None
+            self._in_flight = None
+            self.state = "waiting_init"
+            return KeyframeOutcome(True, f"second keyframe taken, baseline {baseline * 100:.1f} cm ({how}); "
+                                         "initialising", c, wait_for_init=True)  # fmt: skip
+        last = self._last_pose
+        if last is None or last.quality == "lost":
+            return KeyframeOutcome(False, "tracking is lost: no keyframe from this frame")
+        c = self._candidate(last.T_world_cam, "request")
+        return KeyframeOutcome(True, f"keyframe {c.keyframe_id if c else '?'} sent to the mapper", c)
+
+    def median_stage_ms(self) -> dict[str, float]:
+        return {k: float(np.median(v[-300:])) for k, v in self.stats.stage_ms.items() if v}
+
+
+def yaw_of(R: FloatArray) -> float:
+    """Heading of a camera's optical axis in the world frame [rad] (for logs)."""
+    z = R[:, 2]
+    return math.atan2(z[1], z[0])

@@ -1,0 +1,142 @@
+"""The mapper process's core, without the bus: keyframe candidates in, map snapshots (`vision/map`) out.
+
+- `init1` candidate: the start of a (re)initialisation — the current map, if any, is thrown away (the reset counter
+  goes up so the tracker and fusion know poses jump) and keyframe 1 is kept.
+- `init2` candidate: `Initialiser` builds the map from keyframes 1 and 2 with the baseline the candidate's pose
+  carries (|t| of its `T_map_cam`); the snapshot's `event` is "init", or "init_failed" with the reason (nothing is
+  kept, the next `init1` starts over). The map's keyframe ids are the tracker's candidate ids.
+- other candidates: `Mapper.add_keyframe` (re-find points, new points by epipolar search, local bundle adjustment).
+- `idle(should_abort)`: global bundle adjustment and culling while nothing waits.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from schemas.keyframe import KeyframeCandidate
+from schemas.map_update import MapUpdate
+from services.vision.init import Initialiser, build_keyframe
+from services.vision.map import Camera, Map
+from services.vision.mapper import Mapper
+from services.vision.mapsync import map_to_update, pose_matrix
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class MapperStats:
+    candidates: int = 0
+    inits: int = 0
+    init_failures: int = 0
+    keyframes_added: int = 0
+    idle_runs: int = 0
+    last_ms: float = 0.0
+    last_message: str = ""
+
+
+def relabel_keyframes(m: Map, mapping: dict[int, int]) -> None:
+    """Rename keyframe ids (old -> new) everywhere in the map."""
+    kfs = {}
+    for old, kf in m.keyframes.items():
+        kf.id = mapping.get(old, old)
+        kfs[kf.id] = kf
+    m.keyframes = kfs
+    for p in m.points.values():
+        p.source_kf = mapping.get(p.source_kf, p.source_kf)
+        p.observations = {mapping.get(k, k): uv for k, uv in p.observations.items()}
+    m._next_kf = max([m._next_kf, *[k + 1 for k in kfs]])
+
+
+class MapperCore:
+    def __init__(self, camera: Camera, mapper_config: object | None = None):
+        self.camera = camera
+        self.mapper_config = mapper_config
+        self.map = Map()
+        self.mapper: Mapper | None = None
+        self.initialiser = Initialiser()
+        self._init1: KeyframeCandidate | None = None
+        self.stats = MapperStats()
+        self._reset_counter = 0
+
+    def _image(self, c: KeyframeCandidate) -> np.ndarray:
+        if (c.width, c.height) != (self.camera.width, self.camera.height):
+            raise ValueError(f"candidate {c.width}x{c.height} does not match the camera {self.camera.width}x"
+                             f"{self.camera.height}")  # fmt: skip
+        return np.frombuffer(c.image_gray, np.uint8).reshape(c.height, c.width).copy()
+
+    def _update(self, t_ns: int, event: str, message: str = "") -> MapUpdate:
+        up = map_to_update(self.map, t_ns)
+        return MapUpdate(**{**{f: getattr(up, f) for f in up.__struct_fields__}, "event": event, "message": message})
+
+    def on_candidate(self, c: KeyframeCandidate) -> MapUpdate | None:
+        self.stats.candidates += 1
+        t0 = time.perf_counter()
+        try:
+            return self._on_candidate(c)
+        finally:
+            self.stats.last_ms = (time.perf_counter() - t0) * 1e3
+
+    def _on_candidate(self, c: KeyframeCandidate) -> MapUpdate | None:
+        image = self._image(c)
+        if c.reason == "init1":
+            had_map = bool(self.map.keyframes)
+            self._reset_counter += 1
+            self.map = Map(reset_counter=self._reset_counter)
+            self.mapper = None
+            self._init1 = c
+            R = pose_matrix(c.T_map_cam)[:3, :3]
+            n = self.initialiser.start(image, self.camera, R, frame_number=c.frame_number, t_sample_ns=c.t_sample_ns)
+            log.info("initialisation: keyframe 1 (%d corners)%s", n, ", old map dropped" if had_map else "")
+            return self._update(c.t_sample_ns, "reset") if had_map else None
+        if c.reason == "init2":
+            first = self._init1
+            self._init1 = None
+            if first is None or not self.initialiser.started:
+                self.stats.init_failures += 1
+                return self._update(c.t_sample_ns, "init_failed", "second keyframe without a first: start over")
+            baseline = float(np.linalg.norm(pose_matrix(c.T_map_cam)[:3, 3]))
+            res = self.initialiser.finish(image, self.camera, baseline, frame_number=c.frame_number,
+                                          t_sample_ns=c.t_sample_ns)  # fmt: skip
+            self.initialiser.reset()
+            if not res.ok or res.map is None:
+                self.stats.init_failures += 1
+                self.stats.last_message = res.reason
+                log.warning("initialisation failed: %s", res.reason)
+                return self._update(c.t_sample_ns, "init_failed", res.reason)
+            m = res.map
+            ids = sorted(m.keyframes)
+            relabel_keyframes(m, {ids[0]: first.keyframe_id, ids[1]: c.keyframe_id})
+            m.reset_counter = self._reset_counter
+            m.scale_metric = True
+            m.version = max(m.version, 1)
+            self.map = m
+            self.mapper = Mapper(m, self.mapper_config) if self.mapper_config is not None else Mapper(m)
+            self.stats.inits += 1
+            msg = (f"{len(m.points)} points from {res.n_inliers} inliers, baseline {baseline * 100:.1f} cm, parallax "
+                   f"{res.median_parallax_deg:.1f} deg")  # fmt: skip
+            self.stats.last_message = msg
+            log.info("map initialised: %s", msg)
+            return self._update(c.t_sample_ns, "init", msg)
+        if self.mapper is None:
+            log.info("keyframe candidate %d without a map: ignored", c.keyframe_id)
+            return None
+        kf = build_keyframe(c.keyframe_id, image, pose_matrix(c.T_map_cam), self.camera,
+                            frame_number=c.frame_number, t_sample_ns=c.t_sample_ns)  # fmt: skip
+        self.mapper.add_keyframe(kf)
+        self.stats.keyframes_added += 1
+        return self._update(c.t_sample_ns, "keyframe")
+
+    def idle(self, should_abort: object) -> MapUpdate | None:
+        """Global bundle adjustment/culling while idle; a snapshot when the map changed."""
+        if self.mapper is None:
+            return None
+        v = self.map.version
+        self.mapper.run_idle(should_abort)  # type: ignore[arg-type]
+        self.stats.idle_runs += 1
+        if self.map.version == v:
+            return None
+        return self._update(time.time_ns(), "bundle")

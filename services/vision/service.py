@@ -1,0 +1,311 @@
+"""`dronestab vision`: the tracker process on the bus, and the mapper process it starts (`dronestab vision mapper`).
+
+Two processes because GTSAM holds the GIL for a whole solve (DESIGN.md): the tracker must never wait for the mapper.
+
+Tracker process (`VisionService`, liveliness `alive/vision`):
+- Zenoh callback threads only enqueue: `link/video` access units go to the decoder thread's FIFO (every unit is
+  decoded — a P frame needs its predecessors — but only the newest decoded picture is kept for the tracker, so a
+  slow frame makes the tracker skip frames, never fall behind); `link/navdata`, `fusion/state` are latest-value;
+  `vision/map` snapshots are queued for the worker.
+- the worker (`vision-tracker`) owns `TrackerCore`: applies map snapshots, tracks the newest frame, publishes
+  `vision/pose` for every frame it tracks and `vision/keyframe` candidates.
+- `ops/keyframe` (the paper's initialisation steps, or a keyframe on request) runs under the core's lock; the
+  second initialisation step's reply waits (bounded) for the mapper's answer.
+- it starts the mapper as a child process and restarts it if it dies (the new mapper starts an empty map; the
+  tracker sees the reset and initialises again on request).
+
+Mapper process (`MapperService`, liveliness `alive/mapper`): `vision/keyframe` candidates in arrival order into
+`MapperCore`; a snapshot on `vision/map` after every change; global bundle adjustment when idle, aborted between
+iterations as soon as a candidate waits.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from typing import Final
+
+import numpy as np
+
+from dronestab.runner import run_until_stopped
+from schemas import topics
+from schemas.fusion_state import FusionState
+from schemas.keyframe import KeyframeCandidate
+from schemas.map_update import MapUpdate
+from schemas.navdata import Navdata
+from schemas.ops import OpsReply, OpsRequest
+from schemas.video import VideoFrame
+from schemas.vision_pose import VisionPose
+from services.vision.camera import FovCamera
+from services.vision.core import TrackerCore
+
+log = logging.getLogger(__name__)
+
+SERVICE_NAME: Final = "vision"
+MAPPER_NAME: Final = "mapper"
+STATUS_PERIOD_S: Final = 5.0  # [s] between status log lines
+VIDEO_QUEUE_MAX: Final = 120  # access units waiting for the decoder (4 s at 30 Hz)
+INIT_REPLY_TIMEOUT_S: Final = 20.0  # [s] longest wait for the mapper's initialisation answer
+MAPPER_RESTART_S: Final = 1.0  # [s] delay before restarting a dead mapper
+
+
+class VisionService:
+    """The tracker process. `mapper_argv`: the mapper's command line (None: do not start one, e.g. in tests that
+    run it themselves)."""
+
+    def __init__(self, bus: object, camera: FovCamera | None = None, mapper_argv: Sequence[str] | None = None):
+        from dronestab.bus import Bus
+        from services.link.video_decode import H264Decoder
+
+        assert isinstance(bus, Bus)
+        self.bus = bus
+        self.core = TrackerCore(camera or FovCamera.ardrone2_front())
+        self.lock = threading.Lock()
+        self.init_answer = threading.Condition(self.lock)
+        self.stopped = threading.Event()
+        self._stop = threading.Event()
+        self._decoder = H264Decoder("gray")
+        self._units: queue.Queue[VideoFrame] = queue.Queue(VIDEO_QUEUE_MAX)
+        self._maps: queue.Queue[MapUpdate] = queue.Queue(100)
+        self._newest: tuple[np.ndarray, int, int] | None = None
+        self._newest_cv = threading.Condition()
+        self.dropped_units = 0
+        self.skipped_frames = 0
+        self.published = 0
+        self._pose_pub = bus.publisher(topics.VISION_POSE, VisionPose)
+        self._kf_pub = bus.publisher(topics.VISION_KEYFRAME, KeyframeCandidate)
+        self._nav = bus.subscribe_latest(topics.LINK_NAVDATA, Navdata)
+        self._fusion = bus.subscribe_latest(topics.FUSION_STATE, FusionState)
+        bus.subscribe(topics.LINK_VIDEO, VideoFrame, self._on_unit)
+        bus.subscribe(topics.VISION_MAP, MapUpdate, self._on_map)
+        bus.serve_ops("keyframe", self._ops_keyframe)
+        self._mapper_argv = list(mapper_argv) if mapper_argv else None
+        self._mapper: subprocess.Popen[bytes] | None = None
+        self._threads = [
+            threading.Thread(target=self._decode_loop, name="vision-decoder", daemon=True),
+            threading.Thread(target=self._track_loop, name="vision-tracker", daemon=True),
+        ]
+
+    # --- callbacks (never block) ----------------------------------------------------------------------------------
+    def _on_unit(self, unit: VideoFrame) -> None:
+        if unit.camera != "front":
+            return
+        try:
+            self._units.put_nowait(unit)
+        except queue.Full:
+            self.dropped_units += 1
+
+    def _on_map(self, update: MapUpdate) -> None:
+        try:
+            self._maps.put_nowait(update)
+        except queue.Full:
+            log.warning("map update queue full: dropping a snapshot")
+
+    # --- threads --------------------------------------------------------------------------------------------------
+    def start(self) -> None:
+        for t in self._threads:
+            t.start()
+        self._start_mapper()
+
+    def stop(self) -> None:
+        self._stop.set()
+        with self._newest_cv:
+            self._newest_cv.notify_all()
+        for t in self._threads:
+            t.join(timeout=3.0)
+        if self._mapper is not None and self._mapper.poll() is None:
+            self._mapper.terminate()
+            try:
+                self._mapper.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                self._mapper.kill()
+
+    def _start_mapper(self) -> None:
+        if self._mapper_argv is None:
+            return
+        self._mapper = subprocess.Popen(self._mapper_argv)
+        log.info("mapper started, pid %d", self._mapper.pid)
+
+    def _check_mapper(self) -> None:
+        if self._mapper is not None and self._mapper.poll() is not None:
+            log.error("mapper exited with %s: restarting it (the map starts over)", self._mapper.returncode)
+            time.sleep(MAPPER_RESTART_S)
+            self._start_mapper()
+
+    def _decode_loop(self) -> None:
+        try:
+            while not self._stop.is_set():
+                try:
+                    unit = self._units.get(timeout=0.2)
+                except queue.Empty:
+                    continue
+                for frame in self._decoder.decode(unit.data, unit.frame_type):
+                    with self._newest_cv:
+                        if self._newest is not None:
+                            self.skipped_frames += 1
+                        self._newest = (frame.image, unit.t_sample_ns, unit.frame_number)
+                        self._newest_cv.notify()
+        except Exception:
+            log.exception("vision decoder died")
+            self.stopped.set()
+
+    def _track_loop(self) -> None:
+        next_status = time.monotonic() + STATUS_PERIOD_S
+        try:
+            while not self._stop.is_set():
+                with self._newest_cv:
+                    if self._newest is None:
+                        self._newest_cv.wait(timeout=0.2)
+                    item, self._newest = self._newest, None
+                with self.lock:
+                    self._apply_maps()
+                    nav = self._nav.get()
+                    if nav is not None:
+                        self.core.on_navdata(nav)
+                    st = self._fusion.get()
+                    if st is not None:
+                        self.core.on_fusion(st)
+                    if item is not None:
+                        image, t_ns, number = item
+                        pose, candidate = self.core.on_frame(image, t_ns, number)
+                        self._pose_pub.put(pose)
+                        self.published += 1
+                        if candidate is not None:
+                            self._kf_pub.put(candidate)
+                if time.monotonic() >= next_status:
+                    next_status = time.monotonic() + STATUS_PERIOD_S
+                    self._check_mapper()
+                    s = self.core.stats
+                    log.info(
+                        "vision: %s, frames %d tracked %d lost %d reloc %d, map %d points %d keyframes, candidates "
+                        "%d, skipped %d, stage ms %s",
+                        self.core.state, s.frames, s.tracked, s.lost, s.relocalised, len(self.core.map.points),
+                        len(self.core.map.keyframes), s.candidates, self.skipped_frames,
+                        {k: round(v, 2) for k, v in self.core.median_stage_ms().items()},
+                    )  # fmt: skip
+        except Exception:
+            log.exception("vision tracker died")
+            self.stopped.set()
+
+    def _apply_maps(self) -> None:
+        """Under the lock: apply every queued snapshot; wake an ops/keyframe reply waiting for the init answer."""
+        changed = False
+        while True:
+            try:
+                update = self._maps.get_nowait()
+            except queue.Empty:
+                break
+            self.core.on_map(update)
+            changed = changed or update.event in ("init", "init_failed")
+        if changed:
+            self.init_answer.notify_all()
+
+    # --- ops ------------------------------------------------------------------------------------------------------
+    def _ops_keyframe(self, req: OpsRequest) -> OpsReply:
+        t0 = time.monotonic()
+        with self.lock:
+            out = self.core.request_keyframe()
+            if out.candidate is not None:
+                self._kf_pub.put(out.candidate)
+            if not out.wait_for_init or not out.ok:
+                return OpsReply(verb="keyframe", ok=out.ok, message=out.message, elapsed_s=time.monotonic() - t0)
+            deadline = t0 + min(req.timeout_s, INIT_REPLY_TIMEOUT_S)
+            while self.core.state == "waiting_init" and time.monotonic() < deadline:
+                self._apply_maps()
+                self.init_answer.wait(timeout=0.1)
+            result = self.core.init_result
+        if result is None:
+            waited = time.monotonic() - t0
+            why = f"{out.message}; the mapper did not answer within {waited:.1f} s (is it running?)"
+            return OpsReply(verb="keyframe", ok=False, message=why, elapsed_s=waited)
+        return OpsReply(verb="keyframe", ok=result[0], message=result[1], elapsed_s=time.monotonic() - t0)
+
+
+def run_vision(bus: object, duration_s: float | None = None, stop: threading.Event | None = None,
+               mapper_argv: Sequence[str] | None = None) -> int:  # fmt: skip
+    """Run the tracker (and its mapper child) until stopped; 0 on a clean stop."""
+    svc = VisionService(bus, mapper_argv=mapper_argv)
+    return run_until_stopped(svc, duration_s, stop)
+
+
+def mapper_argv_for(connect: Sequence[str], drone_id: str) -> list[str]:
+    """The command line of `dronestab vision mapper` connected like this process."""
+    argv = [sys.executable, "-m", "dronestab", "vision", "mapper", "--drone-id", drone_id]
+    for ep in connect:
+        argv += ["--connect", ep]
+    return argv
+
+
+class MapperService:
+    """The mapper process: candidates in arrival order, a snapshot after every change, global BA when idle."""
+
+    IDLE_AFTER_S: Final = 0.5  # [s] quiet time before a global bundle adjustment
+
+    def __init__(self, bus: object, camera: FovCamera | None = None):
+        from dronestab.bus import Bus
+        from services.vision.mapper_core import MapperCore
+
+        assert isinstance(bus, Bus)
+        self.bus = bus
+        self.core = MapperCore(camera or FovCamera.ardrone2_front())
+        self.stopped = threading.Event()
+        self._stop = threading.Event()
+        self._q: queue.Queue[KeyframeCandidate] = queue.Queue(200)
+        self._pub = bus.publisher(topics.VISION_MAP, MapUpdate)
+        bus.subscribe(topics.VISION_KEYFRAME, KeyframeCandidate, self._on_candidate)
+        self._thread = threading.Thread(target=self._run, name="vision-mapper", daemon=True)
+        self.published = 0
+        self._idle_done_version = -1
+
+    def _on_candidate(self, c: KeyframeCandidate) -> None:
+        try:
+            self._q.put_nowait(c)
+        except queue.Full:
+            log.error("mapper queue full: keyframe candidate %d dropped", c.keyframe_id)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=10.0)
+
+    def _publish(self, up: MapUpdate | None) -> None:
+        if up is not None:
+            self._pub.put(up)
+            self.published += 1
+
+    def _run(self) -> None:
+        next_status = time.monotonic() + STATUS_PERIOD_S
+        try:
+            while not self._stop.is_set():
+                try:
+                    c = self._q.get(timeout=self.IDLE_AFTER_S)
+                except queue.Empty:
+                    if self.core.map.version != self._idle_done_version:
+                        self._publish(self.core.idle(lambda: not self._q.empty() or self._stop.is_set()))
+                        self._idle_done_version = self.core.map.version
+                else:
+                    try:
+                        self._publish(self.core.on_candidate(c))
+                    except ValueError as e:
+                        log.error("keyframe candidate %d rejected: %s", c.keyframe_id, e)
+                if time.monotonic() >= next_status:
+                    next_status = time.monotonic() + STATUS_PERIOD_S
+                    s = self.core.stats
+                    log.info("mapper: %d keyframes, %d points; candidates %d, inits %d (failed %d), last %.0f ms, "
+                             "published %d", len(self.core.map.keyframes), len(self.core.map.points), s.candidates,
+                             s.inits, s.init_failures, s.last_ms, self.published)  # fmt: skip
+        except Exception:
+            log.exception("mapper died")
+            self.stopped.set()
+
+
+def run_mapper(bus: object, duration_s: float | None = None, stop: threading.Event | None = None) -> int:
+    """Run the mapper until stopped; 0 on a clean stop."""
+    return run_until_stopped(MapperService(bus), duration_s, stop)
