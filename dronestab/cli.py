@@ -207,6 +207,8 @@ def cmd_up(args: argparse.Namespace) -> int:
         link_argv += ["--navdata-mode", "full"]  # 200 Hz navdata for the filter
     specs.append(ServiceSpec("link", dronestab_argv(*link_argv)))
     if not args.fake_drone:
+        if not args.oracle_vision:
+            specs.append(ServiceSpec("vision", dronestab_argv("vision")))
         specs.append(ServiceSpec("fusion", dronestab_argv("fusion")))
         specs.append(ServiceSpec("control", dronestab_argv("control")))
     if args.record:
@@ -290,7 +292,7 @@ def cmd_vision_mapper(args: argparse.Namespace) -> int:
 
     stop = _stop_event()
     with Bus.open(_bus_options(args), args.drone_id, MAPPER_NAME) as bus:  # type: ignore[arg-type]
-        return run_mapper(bus, duration_s=args.duration, stop=stop)
+        return run_mapper(bus, duration_s=args.duration, stop=stop, watch_parent=args.watch_parent)
 
 
 def cmd_fusion_identify(args: argparse.Namespace) -> int:
@@ -490,6 +492,7 @@ def build_parser() -> argparse.ArgumentParser:
     vis_sub = vis.add_subparsers(dest="vision_command", metavar="SUBCOMMAND")
     vmap = vis_sub.add_parser("mapper", help="the mapper process: keyframes → map, bundle adjustment in GTSAM")
     vmap.add_argument("--duration", type=float, help="[s] stop after this long")
+    vmap.add_argument("--watch-parent", action="store_true", help="exit when the process that started it exits")
     _add_bus_args(vmap)
     vmap.set_defaults(func=cmd_vision_mapper)
 

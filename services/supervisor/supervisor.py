@@ -56,6 +56,39 @@ class _Child:
     backoff_s: float = BACKOFF_START_S
     failed: bool = False
     stopping: bool = False
+    started_at: float | None = None  # monotonic time of the current process's start
+
+
+def _proc_stat(pid: int) -> list[str] | None:
+    try:
+        raw = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    return raw[raw.rfind(")") + 2 :].split()  # fields from the state on (the name may hold spaces)
+
+
+def process_tree_cpu_s(pid: int) -> float | None:
+    """User + system CPU time [s] of a process and its live descendants (Linux /proc), None if unreadable."""
+    tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    stats: dict[int, list[str]] = {}
+    for d in Path("/proc").glob("[0-9]*"):
+        f = _proc_stat(int(d.name))
+        if f is not None:
+            stats[int(d.name)] = f
+    if pid not in stats:
+        return None
+    children: dict[int, list[int]] = {}
+    for p, f in stats.items():
+        children.setdefault(int(f[1]), []).append(p)  # f[1] = ppid
+    total, todo = 0.0, [pid]
+    while todo:
+        p = todo.pop()
+        f = stats.get(p)
+        if f is None:
+            continue
+        total += (int(f[11]) + int(f[12])) / tick  # utime, stime
+        todo += children.get(p, [])
+    return total
 
 
 def dronestab_argv(*args: str) -> tuple[str, ...]:
@@ -122,6 +155,7 @@ class Supervisor:
             self._argv(spec), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, start_new_session=True
         )
         child.starts += 1
+        child.started_at = time.monotonic()
         proc = child.proc
         threading.Thread(target=self._pump_output, args=(spec.name, proc.stdout), daemon=True).start()
 
@@ -245,8 +279,28 @@ class Supervisor:
         reply = bus.request("land", timeout_s=LAND_TIMEOUT_S)
         self.say("supervisor", f"land: {'ok' if reply.ok else 'FAILED'}: {reply.message}")
 
+    def cpu_report(self) -> dict[str, float]:
+        """CPU share of each running service since it started [% of one core], its child processes included (the
+        vision tracker's mapper). Read from /proc; empty where /proc does not exist."""
+        out: dict[str, float] = {}
+        for child in self.children:
+            proc = child.proc
+            if proc is None or proc.poll() is not None or child.started_at is None:
+                continue
+            cpu_s = process_tree_cpu_s(proc.pid)
+            wall = time.monotonic() - child.started_at
+            if cpu_s is not None and wall > 0:
+                out[child.spec.name] = 100.0 * cpu_s / wall
+        return out
+
     def _stop_all(self) -> int:
         rc = 0
+        cpu = self.cpu_report()
+        if cpu:
+            self.say("supervisor", "CPU share, % of one core: " + ", ".join(f"{k} {v:.0f}" for k, v in cpu.items()))
+            import json
+
+            (self.run_dir / "cpu.json").write_text(json.dumps(cpu, indent=2) + "\n")
         for child in reversed(self.children):
             child.stopping = True
             proc = child.proc

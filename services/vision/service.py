@@ -22,6 +22,7 @@ iterations as soon as a candidate waits.
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import subprocess
 import sys
@@ -235,7 +236,7 @@ def run_vision(bus: object, duration_s: float | None = None, stop: threading.Eve
 
 def mapper_argv_for(connect: Sequence[str], drone_id: str) -> list[str]:
     """The command line of `dronestab vision mapper` connected like this process."""
-    argv = [sys.executable, "-m", "dronestab", "vision", "mapper", "--drone-id", drone_id]
+    argv = [sys.executable, "-m", "dronestab", "vision", "mapper", "--watch-parent", "--drone-id", drone_id]
     for ep in connect:
         argv += ["--connect", ep]
     return argv
@@ -246,10 +247,12 @@ class MapperService:
 
     IDLE_AFTER_S: Final = 0.5  # [s] quiet time before a global bundle adjustment
 
-    def __init__(self, bus: object, camera: FovCamera | None = None):
+    def __init__(self, bus: object, camera: FovCamera | None = None, watch_parent: bool = False):
         from dronestab.bus import Bus
         from services.vision.mapper_core import MapperCore
 
+        # Started by the tracker process: exit with it (a restarted tracker starts a mapper of its own).
+        self._parent = os.getppid() if watch_parent else None
         assert isinstance(bus, Bus)
         self.bus = bus
         self.core = MapperCore(camera or FovCamera.ardrone2_front())
@@ -284,6 +287,9 @@ class MapperService:
         next_status = time.monotonic() + STATUS_PERIOD_S
         try:
             while not self._stop.is_set():
+                if self._parent is not None and os.getppid() != self._parent:
+                    log.warning("the tracker process that started this mapper is gone: stopping")
+                    break
                 try:
                     c = self._q.get(timeout=self.IDLE_AFTER_S)
                 except queue.Empty:
@@ -303,9 +309,14 @@ class MapperService:
                              s.inits, s.init_failures, s.last_ms, self.published)  # fmt: skip
         except Exception:
             log.exception("mapper died")
+        finally:
             self.stopped.set()
 
 
-def run_mapper(bus: object, duration_s: float | None = None, stop: threading.Event | None = None) -> int:
-    """Run the mapper until stopped; 0 on a clean stop."""
-    return run_until_stopped(MapperService(bus), duration_s, stop)
+def run_mapper(
+    bus: object, duration_s: float | None = None, stop: threading.Event | None = None, watch_parent: bool = False
+) -> int:
+    """Run the mapper until stopped (or, with `watch_parent`, until the process that started it is gone)."""
+    svc = MapperService(bus, watch_parent=watch_parent)
+    rc = run_until_stopped(svc, duration_s, stop)
+    return 0 if svc._parent is not None and os.getppid() != svc._parent else rc
