@@ -21,8 +21,16 @@ class KeyframeCandidate(Message, frozen=True, kw_only=True):
     image_gray: Annotated[bytes, doc("uint8 grey image, row-major, width*height bytes")] = b""
     map_version: Annotated[int, doc("map version the pose was tracked against")] = 0
     reason: Annotated[str, doc("why: 'init1', 'init2', 'auto', 'request'")] = "auto"
+    measured_ids: Annotated[list[int], doc("map points the tracker found in this frame (inliers)")] = msgspec.field(
+        default_factory=list
+    )
+    measured_uv: Annotated[list[float], doc("[px] N*2 level-0 positions of measured_ids in this frame")] = (
+        msgspec.field(default_factory=list)
+    )
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if len(self.image_gray) != self.width * self.height:
             raise ValueError("image_gray must hold width*height bytes")
+        if len(self.measured_uv) != 2 * len(self.measured_ids):
+            raise ValueError("measured_uv must hold 2 floats per measured id")

@@ -35,6 +35,7 @@ from schemas.map_update import MapUpdate
 from schemas.navdata import Navdata
 from schemas.vision_pose import VisionPose
 from services.vision.camera import R_BODY_CAM_ARDRONE2
+from services.vision.config import TrackerConfig
 from services.vision.map import Camera, Keyframe, Map
 from services.vision.mapsync import apply_update, pose_msg
 from services.vision.se3 import make_pose
@@ -98,13 +99,13 @@ class CoreStats:
 class TrackerCore:
     """See the module docstring. `tracker_config` is a `TrackerConfig` (None: its defaults)."""
 
-    def __init__(self, camera: Camera, tracker_config: object | None = None, init: InitProcedure | None = None):
+    def __init__(
+        self, camera: Camera, tracker_config: TrackerConfig | None = None, init: InitProcedure | None = None
+    ) -> None:
         self.camera = camera
         self.init_cfg = init or InitProcedure()
         self.map = Map()
-        self.tracker = (
-            Tracker(self.map, camera, tracker_config) if tracker_config is not None else Tracker(self.map, camera)
-        )
+        self.tracker = Tracker(self.map, camera, tracker_config)
         self.store: dict[int, Keyframe] = {}  # keyframes this tracker made, with their pyramids
         self.stats = CoreStats()
         self.state: Literal["no_map", "init1", "waiting_init", "tracking"] = "no_map"
@@ -174,12 +175,12 @@ class TrackerCore:
             self.store.pop(self._in_flight[0], None)
             self._in_flight = None
         if res.keyframe_wanted and self._in_flight is None:
-            candidate = self._candidate(res.T_world_cam, "auto")
+            candidate = self._candidate(res.T_world_cam, "auto", res)
         self._last_pose = res
         return self._pose(res, t_sample_ns, frame_number), candidate
 
     def _lost_pose(self, t_ns: int, frame_number: int) -> VisionPose:
-        scale = "initialising" if self.state in ("init1", "waiting_init") else "none"
+        scale: Literal["none", "initialising"] = "initialising" if self.state in ("init1", "waiting_init") else "none"
         return VisionPose(t_sample_ns=t_ns, frame_number=frame_number, quality="lost", scale_status=scale,
                           reset_counter=self.map.reset_counter, map_version=self.map.version)  # fmt: skip
 
@@ -200,7 +201,7 @@ class TrackerCore:
             quality=res.quality,
             inliers=int(res.inliers),
             attempted=int(res.attempted),
-            scale_status="metric" if self.map.scale_metric or self.state == "tracking" else "none",
+            scale_status="metric" if self.state == "tracking" else "none",
             relocalised=bool(res.relocalised),
             reset_counter=self.map.reset_counter,
             tracked=tracked,
@@ -209,7 +210,9 @@ class TrackerCore:
         )
 
     # --- keyframes ------------------------------------------------------------------------------------------------
-    def _candidate(self, T_world_cam: FloatArray, reason: str) -> KeyframeCandidate | None:
+    def _candidate(
+        self, T_world_cam: FloatArray, reason: str, res: TrackResult | None = None
+    ) -> KeyframeCandidate | None:
         f = self._frame
         if f is None:
             return None
@@ -221,6 +224,12 @@ class TrackerCore:
         self._in_flight = (kid, time.monotonic())
         self.stats.candidates += 1
         h, w = f.image.shape
+        ids: list[int] = []
+        uv: list[float] = []
+        if res is not None and len(res.found.ids):
+            ok = res.found.inlier
+            ids = [int(i) for i in res.found.ids[ok]]
+            uv = [float(v) for v in res.found.uv[ok].ravel()]
         return KeyframeCandidate(
             t_sample_ns=f.t_sample_ns,
             keyframe_id=kid,
@@ -231,6 +240,8 @@ class TrackerCore:
             image_gray=np.ascontiguousarray(f.image).tobytes(),
             map_version=self.map.version,
             reason=reason,
+            measured_ids=ids,
+            measured_uv=uv,
         )
 
     def gravity_rotation(self) -> FloatArray:
@@ -283,7 +294,7 @@ class TrackerCore:
         last = self._last_pose
         if last is None or last.quality == "lost":
             return KeyframeOutcome(False, "tracking is lost: no keyframe from this frame")
-        c = self._candidate(last.T_world_cam, "request")
+        c = self._candidate(last.T_world_cam, "request", last)
         return KeyframeOutcome(True, f"keyframe {c.keyframe_id if c else '?'} sent to the mapper", c)
 
     def median_stage_ms(self) -> dict[str, float]:

@@ -22,6 +22,7 @@ from schemas.map_update import MapUpdate
 from services.vision.init import Initialiser, build_keyframe
 from services.vision.map import Camera, Map
 from services.vision.mapper import Mapper
+from services.vision.mapper_config import MapperConfig
 from services.vision.mapsync import map_to_update, pose_matrix
 
 log = logging.getLogger(__name__)
@@ -52,7 +53,7 @@ def relabel_keyframes(m: Map, mapping: dict[int, int]) -> None:
 
 
 class MapperCore:
-    def __init__(self, camera: Camera, mapper_config: object | None = None):
+    def __init__(self, camera: Camera, mapper_config: MapperConfig | None = None):
         self.camera = camera
         self.mapper_config = mapper_config
         self.map = Map()
@@ -114,7 +115,7 @@ class MapperCore:
             m.scale_metric = True
             m.version = max(m.version, 1)
             self.map = m
-            self.mapper = Mapper(m, self.mapper_config) if self.mapper_config is not None else Mapper(m)
+            self.mapper = Mapper(m, self.mapper_config)
             self.stats.inits += 1
             msg = (f"{len(m.points)} points from {res.n_inliers} inliers, baseline {baseline * 100:.1f} cm, parallax "
                    f"{res.median_parallax_deg:.1f} deg")  # fmt: skip
@@ -126,7 +127,9 @@ class MapperCore:
             return None
         kf = build_keyframe(c.keyframe_id, image, pose_matrix(c.T_map_cam), self.camera,
                             frame_number=c.frame_number, t_sample_ns=c.t_sample_ns)  # fmt: skip
-        self.mapper.add_keyframe(kf)
+        uv = np.asarray(c.measured_uv, dtype=np.float64).reshape(-1, 2)
+        measured = {pid: uv[i] for i, pid in enumerate(c.measured_ids) if pid in self.map.points}
+        self.mapper.add_keyframe(kf, measured)
         self.stats.keyframes_added += 1
         return self._update(c.t_sample_ns, "keyframe")
 
