@@ -1,6 +1,7 @@
 """Camera (lens) models shared by the vision service and the simulator's renderer: pure numpy, no OpenCV.
 
-Two models, one interface (`project`, `project_valid`, `unproject`, `unproject_rays`, `undistort_map`):
+Two models, one interface (`project`, `project_valid`, `project_jacobian`, `unproject`, `unproject_rays`,
+`undistort_map`):
 
 - `FovCamera`: the "FOV"/ATAN model of Devernay & Faugeras ("Straight lines have to be straight", 2001) that PTAM's
   `ATANCamera` implements and tum_ardrone uses for the AR.Drone 2 front camera. `FovCamera.ardrone2_front()` is
@@ -128,6 +129,33 @@ class _LensModel:
     def project(self, p_cam: npt.ArrayLike) -> FloatArray:
         """(N, 3) camera-frame points -> (N, 2) pixels; NaN rows for points behind the camera (z <= 0)."""
         return self.project_valid(p_cam)[0]
+
+    def distort_jacobian(self, xy: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Undistorted normalised (N, 2) -> (distorted normalised (N, 2), d(x_d, y_d)/d(x, y) (N, 2, 2))."""
+        raise NotImplementedError
+
+    def project_jacobian(self, p_cam: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """(N, 3) camera-frame points -> (pixels (N, 2), d(u, v)/d(X, Y, Z) (N, 2, 3)), analytic. Rows of points
+        behind the camera (z <= 0) are NaN, as in `project`."""
+        p = _as_points(p_cam, 3)
+        z = p[:, 2]
+        in_front = z > 0.0
+        inv_z = 1.0 / np.where(in_front, z, 1.0)
+        xy = p[:, :2] * inv_z[:, None]
+        d, Jd = self.distort_jacobian(xy)
+        uv = np.stack([self.cx + self.fx * d[:, 0], self.cy + self.fy * d[:, 1]], axis=1)
+        # d(x, y)/d(X, Y, Z) = [[1/z, 0, -x/z], [0, 1/z, -y/z]]
+        Jn = np.zeros((len(p), 2, 3))
+        Jn[:, 0, 0] = inv_z
+        Jn[:, 1, 1] = inv_z
+        Jn[:, 0, 2] = -xy[:, 0] * inv_z
+        Jn[:, 1, 2] = -xy[:, 1] * inv_z
+        J = Jd @ Jn
+        J[:, 0, :] *= self.fx
+        J[:, 1, :] *= self.fy
+        uv[~in_front] = np.nan
+        J[~in_front] = np.nan
+        return uv, J
 
     def unproject(self, uv: npt.ArrayLike) -> FloatArray:
         """(N, 2) pixels -> (N, 2) undistorted normalised coordinates (x/z, y/z); NaN where not invertible."""
@@ -284,6 +312,28 @@ class FovCamera(_LensModel):
         r = np.hypot(xy_d[:, 0], xy_d[:, 1])
         return xy_d * self.undistortion_ratio(r)[:, None]
 
+    def distort_jacobian(self, xy: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """x_d = g(r) x with g = distortion_ratio: d x_d / d x = g I + (g'(r) / r) x x^T, where
+        g'(r) / r = (k / (omega (1 + k^2 r^2)) - g) / r^2, k = 2 tan(omega / 2) (a Taylor series below r = 1e-3)."""
+        r = np.hypot(xy[:, 0], xy[:, 1])
+        if self.omega == 0.0:
+            g = np.ones_like(r)
+            h = np.zeros_like(r)
+        else:
+            k, om = self._two_tan, self.omega
+            small = r < 1e-3
+            safe = np.where(small, 1.0, r)
+            g = np.arctan(safe * k) / (om * safe)
+            h = (k / (om * (1.0 + (k * safe) ** 2)) - g) / (safe * safe)
+            if np.any(small):
+                s2 = (k * r[small]) ** 2
+                g[small] = (k / om) * (1.0 - s2 / 3.0 + s2 * s2 / 5.0)
+                h[small] = (k / om) * k * k * (-2.0 / 3.0 + 0.8 * s2 - (6.0 / 7.0) * s2 * s2)
+        J = h[:, None, None] * xy[:, :, None] * xy[:, None, :]
+        J[:, 0, 0] += g
+        J[:, 1, 1] += g
+        return xy * g[:, None], J
+
     @property
     def max_radius(self) -> float:
         # PTAM: the largest distorted radius from the normalised centre to the farther image edge on each axis,
@@ -351,6 +401,19 @@ class PinholeRadTanCamera(_LensModel):
         xd = x * radial + 2.0 * self.p1 * x * y + self.p2 * (r2 + 2.0 * x * x)
         yd = y * radial + self.p1 * (r2 + 2.0 * y * y) + 2.0 * self.p2 * x * y
         return np.stack([xd, yd], axis=1)
+
+    def distort_jacobian(self, xy: FloatArray) -> tuple[FloatArray, FloatArray]:
+        x, y = xy[:, 0], xy[:, 1]
+        k1, k2, p1, p2 = self.k1, self.k2, self.p1, self.p2
+        r2 = x * x + y * y
+        radial = 1.0 + k1 * r2 + k2 * r2 * r2
+        d_radial = 2.0 * k1 + 4.0 * k2 * r2
+        J = np.empty((len(xy), 2, 2))
+        J[:, 0, 0] = radial + x * x * d_radial + 2.0 * p1 * y + 6.0 * p2 * x
+        J[:, 0, 1] = x * y * d_radial + 2.0 * p1 * x + 2.0 * p2 * y
+        J[:, 1, 0] = x * y * d_radial + 2.0 * p1 * x + 2.0 * p2 * y
+        J[:, 1, 1] = radial + y * y * d_radial + 6.0 * p1 * y + 2.0 * p2 * x
+        return self.distort_normalised(xy), J
 
     def undistort_normalised(self, xy_d: FloatArray, iterations: int = 30) -> FloatArray:
         k1, k2, p1, p2 = self.k1, self.k2, self.p1, self.p2

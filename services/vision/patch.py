@@ -77,6 +77,8 @@ _OFFS8 = np.arange(-PATCH_HALF, PATCH_HALF, dtype=np.int64)
 _DX8, _DY8 = np.meshgrid(_OFFS8, _OFFS8)
 _DX8F, _DY8F = _DX8.ravel().astype(np.float64), _DY8.ravel().astype(np.float64)
 _DX8I, _DY8I = _DX8.ravel(), _DY8.ravel()
+_DX9, _DY9 = np.meshgrid(np.arange(-PATCH_HALF, PATCH_HALF + 1), np.arange(-PATCH_HALF, PATCH_HALF + 1))
+_DX9I, _DY9I = _DX9.ravel().astype(np.int64), _DY9.ravel().astype(np.int64)
 
 
 @dataclass
@@ -194,17 +196,22 @@ def search_level(A: npt.ArrayLike, n_levels: int, source_level: int = 0) -> int:
 def _bilinear(img: Image, x: FloatArray, y: FloatArray) -> FloatArray:
     """Bilinear samples of `img` at (x, y) (any equal shapes); the caller keeps them within [0, w-1] x [0, h-1]."""
     h, w = img.shape
-    x0 = np.clip(np.floor(x).astype(np.int64), 0, w - 2)
-    y0 = np.clip(np.floor(y).astype(np.int64), 0, h - 2)
-    fx = x - x0
-    fy = y - y0
+    xf = np.floor(x)
+    yf = np.floor(y)
+    fx = x - xf
+    fy = y - yf
+    x0 = np.minimum(xf.astype(np.int64), w - 2)
+    y0 = np.minimum(yf.astype(np.int64), h - 2)
+    fx += xf - x0  # 1.0 where x == w - 1 exactly
+    fy += yf - y0
     flat = img.reshape(-1)
     i = y0 * w + x0
     a = flat[i].astype(np.float64)
     b = flat[i + 1]
-    c = flat[i + w]
-    d = flat[i + w + 1]
     top = a + fx * (b - a)
+    i += w
+    c = flat[i].astype(np.float64)
+    d = flat[i + 1]
     bot = c + fx * (d - c)
     out: FloatArray = top + fy * (bot - top)
     return out
@@ -236,15 +243,15 @@ def _subpix_single(img: Image, t10: FloatArray, p0: FloatArray) -> tuple[FloatAr
         return p0.copy(), False
     Hinv = np.linalg.inv(H)
     p = p0.astype(np.float64).copy()
-    xs, ys = p[0] + _DX8F, p[1] + _DY8F
-    if not np.all(_inside(xs, ys, img.shape)):
-        return p0.copy(), False
-    c = float(_bilinear(img, xs, ys).mean() - core.mean())
-    for _ in range(SUBPIX_ITERATIONS):
-        xs, ys = p[0] + _DX8F, p[1] + _DY8F
-        if not np.all(_inside(xs, ys, img.shape)):
+    h, w = img.shape
+    c = 0.0
+    for it in range(SUBPIX_ITERATIONS):
+        if not (PATCH_HALF <= p[0] < w - PATCH_HALF - 1 and PATCH_HALF <= p[1] < h - PATCH_HALF - 1):
             return p0.copy(), False
-        r = _bilinear(img, xs, ys) - core - c
+        r = _bilinear(img, p[0] + _DX8F, p[1] + _DY8F) - core
+        if it == 0:
+            c = float(r.mean())
+        r -= c
         step = Hinv @ (J.T @ r)
         p -= step[:2]
         c += float(step[2])
@@ -267,12 +274,15 @@ def find_point(
     max_score: float = DEFAULT_MAX_SCORE,
     *,
     subpixel: bool = True,
+    ambiguity_ratio: float = AMBIGUITY_RATIO,
 ) -> Match | None:
     """Find one map point in the target image (see the module docstring for the steps).
 
     radius_px: search radius in level-0 px around `uv_pred` (default: the point projected with T_cam_world_target).
-    max_score: largest accepted ZMSSD per pixel [grey level^2]. Returns None when the point is not visible, its warp
-    is rejected, no FAST corner lies in the radius, the best score is too high, or the best is ambiguous."""
+    max_score: largest accepted ZMSSD per pixel [grey level^2]. ambiguity_ratio: the ratio test's bound (inf turns
+    it off). subpixel: refine the position (else the corner is returned, subpixel=False). Returns None when the point
+    is not visible, its warp is rejected, no FAST corner lies in the radius, the best score is too high, or the best
+    is ambiguous."""
     T = np.asarray(T_cam_world_target, dtype=np.float64)
     n_levels = min(len(target_pyramid), len(target_corners))
     if uv_pred is None:
@@ -319,7 +329,7 @@ def find_point(
     for s, pos in cands:
         if float(np.hypot(*(pos - best_pos))) >= MIN_SEPARATION_LEVEL_PX:
             second = min(second, s)
-    if best > max_score * PATCH_PIXELS or not best < AMBIGUITY_RATIO * second:
+    if best > max_score * PATCH_PIXELS or not best < ambiguity_ratio * second:
         return None
     pos, ok = _subpix_single(img, t10, best_pos) if subpixel else (best_pos, False)
     return Match(
@@ -357,17 +367,19 @@ def find_points_arrays(
     max_score: float = DEFAULT_MAX_SCORE,
     *,
     subpixel: bool = True,
+    ambiguity_ratio: float = AMBIGUITY_RATIO,
     allowed_levels: tuple[int, int] | None = None,
-    sorted_corners: Sequence[tuple[FloatArray, FloatArray]] | None = None,
+    prepared: PreparedTarget | None = None,
 ) -> MatchArrays:
     """Batched patch search on point arrays (N rows): the tracker's entry point; same results as `find_point`.
 
     radius_px: level-0 radius, scalar or (N,). allowed_levels (lo, hi): only search points whose search level is in
-    [lo, hi] (the tracker's coarse stage); others are returned not found with their level. sorted_corners: the
-    per-level output of `_sorted_corners` if the caller caches it across calls on the same frame."""
+    [lo, hi] (the tracker's coarse stage); others are returned not found with their level. prepared:
+    `prepare_target(target_pyramid, target_corners)` if the caller searches the same frame more than once."""
     T = np.asarray(T_cam_world_target, dtype=np.float64)
     n = len(p_world)
-    n_levels = min(len(target_pyramid), len(target_corners))
+    prep = prepare_target(target_pyramid, target_corners) if prepared is None else prepared
+    n_levels = len(prep.pyramid)
     out = MatchArrays(
         found=np.zeros(n, bool),
         uv=np.full((n, 2), np.nan),
@@ -378,12 +390,12 @@ def find_points_arrays(
     )
     if n == 0:
         return out
-    pc = p_world @ T[:3, :3].T + T[:3, 3]
     if uv_pred is None:
+        pc = p_world @ T[:3, :3].T + T[:3, 3]
         uvp, vis = camera_target.project_valid(pc)
     else:
         uvp = np.asarray(uv_pred, dtype=np.float64).reshape(n, 2)
-        vis = np.isfinite(uvp).all(axis=1)
+        vis = np.asarray(np.isfinite(uvp).all(axis=1), dtype=bool)
     radius = np.broadcast_to(np.asarray(radius_px, dtype=np.float64), (n,))
 
     # Warps, grouped by source keyframe.
@@ -440,10 +452,10 @@ def find_points_arrays(
     for L in np.unique(levels_here):
         L = int(L)
         rows = np.flatnonzero(levels_here == L)
-        xs, ys = sorted_corners[L] if sorted_corners is not None else _sorted_corners(target_corners[L])
+        xs, ys = prep.sorted_corners[L]
         if len(xs) == 0:
             continue
-        img = target_pyramid[L]
+        img = prep.pyramid[L]
         h, w = img.shape
         cy, cx, rr = centres[rows, 1], centres[rows, 0], r_l[rows]
         lo = np.searchsorted(ys, cy - rr, side="left")
@@ -485,7 +497,7 @@ def find_points_arrays(
         second[rows] = sec
         del sc_s
 
-    accept = (best <= max_score * PATCH_PIXELS) & (best < AMBIGUITY_RATIO * second)
+    accept = (best <= max_score * PATCH_PIXELS) & (best < ambiguity_ratio * second)
     rows_found = np.flatnonzero(accept)
     gi = idx[rows_found]
     out.found[gi] = True
@@ -494,22 +506,50 @@ def find_points_arrays(
     pos = best_pos[rows_found].copy()
     conv = np.zeros(len(rows_found), bool)
     if subpixel and len(rows_found):
-        for L in np.unique(levels_here[rows_found]):
-            sel = np.flatnonzero(levels_here[rows_found] == L)
-            r = rows_found[sel]
-            p_ref, ok_ref = _subpix_batch(target_pyramid[int(L)], core[r], gx[r], gy[r], best_pos[r])
-            pos[sel] = p_ref
-            conv[sel] = ok_ref
+        r = rows_found
+        pos, conv = _subpix_batch(prep, levels_here[r], core[r], gx[r], gy[r], best_pos[r])
     lv = levels_here[rows_found]
     out.uv[gi] = (pos + 0.5) * np.power(2.0, lv)[:, None] - 0.5
     out.subpixel[gi] = conv
     return out
 
 
+@dataclass(frozen=True)
+class PreparedTarget:
+    """Per-frame data the batched search reuses across calls (coarse and fine stage): corners sorted by row per level
+    and all pyramid levels as one flat float32 array (level L starts at `offset[L]`, row stride `width[L]`)."""
+
+    pyramid: Sequence[Image]
+    corners: Sequence[Corners]
+    sorted_corners: list[tuple[FloatArray, FloatArray]]
+    flat: npt.NDArray[np.float32]
+    offset: IntArray
+    width: IntArray
+    height: IntArray
+
+
+def prepare_target(pyramid: Sequence[Image], corners: Sequence[Corners]) -> PreparedTarget:
+    n = min(len(pyramid), len(corners))
+    sizes = [pyramid[i].size for i in range(n)]
+    offset = np.r_[0, np.cumsum(sizes)[:-1]].astype(np.int64)
+    flat = np.concatenate([pyramid[i].reshape(-1) for i in range(n)]).astype(np.float32)
+    return PreparedTarget(
+        pyramid=pyramid[:n],
+        corners=corners[:n],
+        sorted_corners=[_sorted_corners(corners[i]) for i in range(n)],
+        flat=flat,
+        offset=offset,
+        width=np.array([pyramid[i].shape[1] for i in range(n)], np.int64),
+        height=np.array([pyramid[i].shape[0] for i in range(n)], np.int64),
+    )
+
+
 def _subpix_batch(
-    img: Image, core: FloatArray, gx: FloatArray, gy: FloatArray, p0: FloatArray
+    prep: PreparedTarget, level: IntArray, core: FloatArray, gx: FloatArray, gy: FloatArray, p0: FloatArray
 ) -> tuple[FloatArray, BoolArray]:
-    """Vectorised `_subpix_single` over K points: templates (K, 64) and gradients, start positions (K, 2)."""
+    """Vectorised `_subpix_single` over K points of any levels: templates (K, 64) and gradients, start positions
+    (K, 2) in level px. All 64 samples of a patch share one set of bilinear weights, so only the K positions are
+    floored; the samples are gathered from the flat pyramid with per-point base offsets and row strides."""
     k = len(p0)
     H = np.empty((k, 3, 3))
     H[:, 0, 0] = np.einsum("ij,ij->i", gx, gx)
@@ -521,25 +561,43 @@ def _subpix_batch(
     good = np.abs(np.linalg.det(H)) >= 1e-9
     Hinv = np.zeros_like(H)
     Hinv[good] = np.linalg.inv(H[good])
+    # Step = H^-1 J^T r; G = H^-1 J^T (K, 3, 64) is fixed (inverse compositional).
+    G = np.einsum("kij,kjp->kip", Hinv, np.stack([gx, gy, np.ones_like(gx)], axis=1)).astype(np.float32)
+    core32 = core.astype(np.float32)
+    w = prep.width[level]
+    h = prep.height[level]
+    base0 = prep.offset[level]
+    offs = _DY9I[None, :] * w[:, None] + _DX9I[None, :]  # (K, 81): a 9x9 window per point
+    # A position's 8x8 bilinear footprint stays inside when x - 4 >= 0 and x + 3 < w - 1 (so x0 + 1 exists).
+    hi_x = (w - PATCH_HALF - 1).astype(np.float64)
+    hi_y = (h - PATCH_HALF - 1).astype(np.float64)
+    flat = prep.flat
     p = p0.astype(np.float64).copy()
-    xs, ys = p[:, 0, None] + _DX8F, p[:, 1, None] + _DY8F
-    good &= _inside(xs, ys, img.shape).all(axis=1)
     c = np.zeros(k)
-    g0 = np.flatnonzero(good)
-    c[g0] = _bilinear(img, xs[g0], ys[g0]).mean(axis=1) - core[g0].mean(axis=1)
     conv = np.zeros(k, bool)
     active = good.copy()
-    for _ in range(SUBPIX_ITERATIONS):
+    for it in range(SUBPIX_ITERATIONS):
         a = np.flatnonzero(active)
         if len(a) == 0:
             break
-        xs, ys = p[a, 0, None] + _DX8F, p[a, 1, None] + _DY8F
-        ins = _inside(xs, ys, img.shape).all(axis=1)
-        active[a[~ins]] = False
-        a, xs, ys = a[ins], xs[ins], ys[ins]
-        r = _bilinear(img, xs, ys) - core[a] - c[a, None]
-        jr = np.stack([np.einsum("ij,ij->i", gx[a], r), np.einsum("ij,ij->i", gy[a], r), r.sum(axis=1)], axis=1)
-        step = np.einsum("ijk,ik->ij", Hinv[a], jr)
+        x, y = p[a, 0], p[a, 1]
+        ins = (x >= PATCH_HALF) & (x < hi_x[a]) & (y >= PATCH_HALF) & (y < hi_y[a])
+        if not ins.all():
+            active[a[~ins]] = False
+            a, x, y = a[ins], x[ins], y[ins]
+        x0 = np.floor(x)
+        y0 = np.floor(y)
+        fx = (x - x0).astype(np.float32)[:, None, None]
+        fy = (y - y0).astype(np.float32)[:, None, None]
+        win = flat[(base0[a] + y0.astype(np.int64) * w[a] + x0.astype(np.int64))[:, None] + offs[a]]
+        win = win.reshape(-1, PATCH_SIZE + 1, PATCH_SIZE + 1)
+        top = win[:, :-1, :-1] + fx * (win[:, :-1, 1:] - win[:, :-1, :-1])
+        bot = win[:, 1:, :-1] + fx * (win[:, 1:, 1:] - win[:, 1:, :-1])
+        r = (top + fy * (bot - top)).reshape(-1, PATCH_PIXELS) - core32[a]
+        if it == 0:
+            c[a] = r.mean(axis=1)
+        r -= c[a, None].astype(np.float32)
+        step = np.einsum("kip,kp->ki", G[a], r)
         p[a] -= step[:, :2]
         c[a] += step[:, 2]
         moved = np.hypot(p[a, 0] - p0[a, 0], p[a, 1] - p0[a, 1]) > SUBPIX_MAX_SHIFT_LEVEL_PX
@@ -578,6 +636,7 @@ def find_points(
     max_score: float = DEFAULT_MAX_SCORE,
     *,
     subpixel: bool = True,
+    ambiguity_ratio: float = AMBIGUITY_RATIO,
 ) -> list[Match | None]:
     """Batched `find_point` over many points (sources: keyframe id -> Keyframe for every point's source_kf);
     uv_pred: (N, 2) level-0 predictions or None (project). Same results as calling `find_point` per point."""
@@ -597,6 +656,7 @@ def find_points(
         uv_pred,
         max_score,
         subpixel=subpixel,
+        ambiguity_ratio=ambiguity_ratio,
     )
     out: list[Match | None] = []
     for i in range(len(points)):
