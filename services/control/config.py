@@ -264,15 +264,18 @@ class LandConfig:
 def _xy_gains() -> PidGains:
     # [tuned] with `dronestab tune` at the configured delays: with the 0.2 s prediction the residual loop delay is
     # half a 30 Hz control period (16.7 ms): phase margin 48.7°, gain margin 21.9 dB, back from a step within 10 %
-    # in 2.0 s and 2 % in 3.2 s, no overshoot; 44.8° even if the prediction leaves 33 ms. The anchor's robust PD
-    # (Kp 1.41, Kd 1.41 per 24° = 2.82 / 2.82 per 12°) keeps only 45.9° (41.3° at 33 ms); Kp −11 %, Kd −22 % buys
-    # 3° of margin for +20 % RMS turbulence error (7.5 vs 6.3 mm at σ_d 0.05 m/s², linear model).
+    # in 2.0 s and 2 % in 3.2 s, no overshoot; 44.8° even if the prediction leaves 33 ms. At the 50 Hz rate (10 ms):
+    # 50.2°, 26.3 dB. In the simulator a PD holds within ~2 cm RMS on a perfect state (turbulence 0.05 m/s² and
+    # the 0.2° attitude bias: 0.195 m per m/s² steady offset); an integrator (Ki 1–3) or Kp 4–5 gained < 5 mm there
+    # and nothing measurable with fusion in the loop (2026-12 experiments), so the paper's PD stays. The anchor's
+    # robust PD (Kp 1.41, Kd 1.41 per 24° = 2.82 / 2.82 per 12°) keeps only 45.9° (41.3° at 33 ms); Kp −11 %, Kd −22 %
+    # buys 3° of margin for +20 % RMS turbulence error (7.5 vs 6.3 mm at σ_d 0.05 m/s², linear model).
     return PidGains(kp=2.5, kd=2.2, ki=0.0, i_limit=0.2, out_min=-0.6, out_max=0.6)
 
 
 def _xy_unpredicted_gains() -> PidGains:
     # [anchor] the robust PD without prediction (0.35 / 0.50 per 24° → 0.70 / 1.00 per 12°): phase margin 45.9° at
-    # the full 0.2 s loop delay + 16.7 ms sampling (`dronestab tune`).
+    # the full 0.2 s loop delay + 16.7 ms sampling (`dronestab tune`); 46.7° at 50 Hz (10 ms).
     return PidGains(kp=0.7, kd=1.0, ki=0.0, i_limit=0.2, out_min=-0.6, out_max=0.6)
 
 
@@ -297,9 +300,11 @@ def _yaw_gains() -> PidGains:
 class ControlConfig:
     """Everything the control service needs. Frozen and validated on construction."""
 
-    rate_hz: float = 30.0
+    rate_hz: float = 50.0
     """[Hz] 5–100. Control rate: a command on every new fusion state, at most this often, and at least at
-    rate/1.5 without one (stale checks, status). [paper] 30 Hz video; tum publishes its prediction at 30 Hz."""
+    rate/1.5 without one (stale checks, status). [tuned] fusion publishes at 50 Hz (FusionConfig.publish_rate_hz):
+    at 30 Hz (tum's, the paper's video rate) a state arriving 20 ms after the last tick waited 13 ms for the rate cap
+    (the state → command latency was ~11 ms median); at 50 Hz every state is answered at once."""
     command_ttl_ms: int = 150
     """[ms] 20–1000. Validity of each command after its computation (the link hovers when it runs out; it also
     applies its own 150 ms timeout). [tum] commands re-sent at least every 110 ms; 4.5 control periods."""

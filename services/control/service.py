@@ -40,7 +40,9 @@ log = logging.getLogger(__name__)
 
 SERVICE_NAME = "control"
 TICKET_WAIT_S = 1.0  # [s] an ops handler waits this long for the control thread to accept or refuse
-MIN_TICK_FRACTION = 0.9  # ticks on new states are at least this fraction of a period apart (rate cap)
+MIN_TICK_FRACTION = (
+    0.6  # ticks on new states are at least this fraction of a period apart (rate cap; fusion's timer jitters)
+)
 MAX_TICK_PERIODS = 1.5  # without a new state, tick after this many periods anyway
 LATENCY_WINDOW = 3000  # ticks kept for the latency statistics
 
@@ -142,20 +144,23 @@ class ControlService:
     def _loop(self) -> None:
         period = self.cfg.period_s
         seen = 0
-        last = time.monotonic() - period
+        last = time.monotonic() - period  # the last tick of either kind (for the at-least-every rule)
+        last_fresh = last  # the last tick on a new state (for the rate cap: a keep-alive tick never delays one)
         while not self._stop.is_set():
             wait = last + MAX_TICK_PERIODS * period - time.monotonic()
             _, count = self._state.wait_newer(seen, timeout=max(wait, 0.0))
             fresh = count > seen
             now = time.monotonic()
             if fresh:
-                early = last + MIN_TICK_FRACTION * period - now
+                early = last_fresh + MIN_TICK_FRACTION * period - now
                 if early > 0.0 and self._stop.wait(early):
                     return
                 seen = self._state.count
             elif now - last < MAX_TICK_PERIODS * period:
                 continue
             last = time.monotonic()
+            if fresh:
+                last_fresh = last
             self._tick(fresh)
 
     def _tick(self, fresh: bool) -> None:

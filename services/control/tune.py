@@ -15,8 +15,8 @@ The loop L = C·P·e^(−sT) gives the gain and phase margins. The step response
 measurement: y/r = (Kp + Ki/s)·P·D / (1 + L) — the same as the return from a push (an initial offset at rest).
 
 Delays: without prediction the loop carries the measurement → actuation delay `--delay` (default
-ModelConfig.loop_delay_s = 0.2 s) plus half a control period (the 30 Hz zero-order hold); with fusion's prediction
-(ModelConfig.prediction_horizon_s, 0.2 s) only the residual max(delay − horizon, 0) + half a period remains.
+ModelConfig.loop_delay_s = 0.2 s) plus half a control period (the zero-order hold at `rate_hz`); with fusion's
+prediction (ModelConfig.prediction_horizon_s, 0.2 s) only the residual max(delay − horizon, 0) + half a period remains.
 z (vertical-speed lag 1.25 s, 0.7 m/s per u) and yaw (yaw-rate lag 0.04 s, 100°/s per u) are analysed the same way.
 
 The plot uses matplotlib if importable (python-control depends on it), otherwise OpenCV (the vision service's).

@@ -6,8 +6,12 @@ settle, hold (`ops/hold`, or the firmware's own hover in `onboard` mode), push t
 (`ops/push`), and measure the horizontal distance from the hold point against `sim/truth` for `duration_s`.
 Metrics per run: `error_after_m` (the paper's figure: the distance `duration_s` after the push), `rms_m` over
 that window, `max_excursion_m`, `settle_s` (time after the push until the error stays under `settle_band_m`), and
-the filter's own horizontal estimation error against truth (RMS, where fusion runs). The JSON has every run and
-the medians per mode; a PNG (top view + error over time) when asked.
+the filter's own horizontal estimation error against truth (RMS, where fusion runs), and the command latency
+where control runs: `latency_state_to_command_ms` (median, a fusion/state's publication to the publication of the
+control/command answering it: each command is paired with the newest state published before the command's
+t_sample_ns), `latency_command_to_send_ms` (the link's own median from a command's publication to its first PCMD
+datagram, link/status) and their sum `latency_state_to_send_ms` (new fusion state → command leaving the link).
+The JSON has every run and the medians per mode; a PNG (top view + error over time) when asked.
 
 Modes (the baselines, in one run): `onboard` — PCMD flag 0, the firmware's hover on its bottom camera;
 `navdata` — our fusion + control with no visual pose; `oracle` — the simulator's stand-in visual pose;
@@ -32,9 +36,19 @@ from typing import Any
 import numpy as np
 
 from dronestab.bus import Bus, BusOptions, open_router
-from schemas import ControlStatus, FusionState, Navdata, OpsRequest, SimTruth
+from schemas import ControlCommand, ControlStatus, FusionState, LinkStatus, Navdata, OpsRequest, SimTruth
 
 MODES = ("onboard", "navdata", "oracle", "vision")
+METRICS = (
+    "error_after_m",
+    "rms_m",
+    "max_excursion_m",
+    "settle_s",
+    "filter_rms_m",
+    "latency_state_to_command_ms",
+    "latency_command_to_send_ms",
+    "latency_state_to_send_ms",
+)
 
 
 @dataclass(frozen=True)
@@ -69,6 +83,9 @@ class RunResult:
     max_excursion_m: float = math.nan
     settle_s: float = math.nan
     filter_rms_m: float = math.nan
+    latency_state_to_command_ms: float = math.nan
+    latency_command_to_send_ms: float = math.nan
+    latency_state_to_send_ms: float = math.nan
     track: list[tuple[float, float, float]] = field(default_factory=list)  # (t after push [s], x, y)
 
 
@@ -144,6 +161,8 @@ def _fly(opts: HoldOptions, mode: str, seed: int, bus: Bus) -> RunResult:
     truth_q = bus.subscribe_fifo("sim/truth", SimTruth, maxlen=200_000)
     fusion_q = bus.subscribe_fifo("fusion/state", FusionState, maxlen=200_000)
     status_q = bus.subscribe_fifo("control/status", ControlStatus, maxlen=200_000)
+    command_q = bus.subscribe_fifo("control/command", ControlCommand, maxlen=200_000)
+    link_status = bus.subscribe_latest("link/status", LinkStatus)
     up = bus.request("takeoff", OpsRequest(verb="takeoff", timeout_s=15.0), timeout_s=16.0)
     if not up.ok:
         return RunResult(mode, seed, False, f"takeoff: {up.message}")
@@ -174,6 +193,11 @@ def _fly(opts: HoldOptions, mode: str, seed: int, bus: Bus) -> RunResult:
     states: list[FusionState] = []
     while (s := fusion_q.get()) is not None:
         states.append(s)
+    commands: list[ControlCommand] = []
+    while (c := command_q.get()) is not None:
+        if c.t_sample_ns >= t_push_ns:
+            commands.append(c)
+    ls = link_status.get()
     reasons: collections.Counter[str] = collections.Counter()
     while (cs := status_q.get()) is not None:
         if cs.t_sample_ns >= t_push_ns:
@@ -201,7 +225,25 @@ def _fly(opts: HoldOptions, mode: str, seed: int, bus: Bus) -> RunResult:
             tx = np.interp(est[:, 0], t_truth, xy[:, 0])
             ty = np.interp(est[:, 0], t_truth, xy[:, 1])
             res.filter_rms_m = float(np.sqrt(np.mean((est[:, 1] - tx) ** 2 + (est[:, 2] - ty) ** 2)))
+    res.latency_state_to_command_ms = state_to_command_ms(states, commands)
+    if ls is not None and ls.command_send_latency_ms is not None and mode != "onboard":
+        res.latency_command_to_send_ms = ls.command_send_latency_ms
+    res.latency_state_to_send_ms = res.latency_state_to_command_ms + res.latency_command_to_send_ms
     return res
+
+
+def state_to_command_ms(states: list[FusionState], commands: list[ControlCommand]) -> float:
+    """[ms] Median of command t_pub − t_pub of the newest state published before the command's t_sample_ns
+    (the state the controller answered); NaN without both."""
+    pubs = np.array(sorted(s.t_pub_ns for s in states if s.t_pub_ns > 0), dtype=np.int64)
+    if not len(pubs):
+        return math.nan
+    lat = []
+    for c in commands:
+        i = int(np.searchsorted(pubs, c.t_sample_ns, side="right")) - 1
+        if i >= 0 and c.t_pub_ns > 0 and not c.hover:
+            lat.append((c.t_pub_ns - pubs[i]) / 1e6)
+    return float(np.median(lat)) if lat else math.nan
 
 
 def summarise(results: list[RunResult]) -> dict[str, dict[str, float]]:
@@ -209,7 +251,7 @@ def summarise(results: list[RunResult]) -> dict[str, dict[str, float]]:
     for mode in dict.fromkeys(r.mode for r in results):
         ok = [r for r in results if r.mode == mode and r.ok]
         out[mode] = {"runs": len([r for r in results if r.mode == mode]), "ok": len(ok)}
-        for key in ("error_after_m", "rms_m", "max_excursion_m", "settle_s", "filter_rms_m"):
+        for key in METRICS:
             vals = [getattr(r, key) for r in ok if math.isfinite(getattr(r, key))]
             out[mode][key] = float(np.median(vals)) if vals else math.nan
     return out
@@ -218,12 +260,14 @@ def summarise(results: list[RunResult]) -> dict[str, dict[str, float]]:
 def format_table(summary: dict[str, dict[str, float]], scene: str) -> str:
     head = (
         f"{'mode':<9} {'runs':>5} {'error_after_m':>14} {'rms_m':>8} {'max_m':>8} {'settle_s':>9} {'filter_rms_m':>13}"
+        f" {'state->send_ms':>15}"
     )
     lines = [f"hold in {scene}: medians over seeds (paper, college room: 0.07 m after 20 s)", head]
     for mode, s in summary.items():
         lines.append(
             f"{mode:<9} {int(s['ok'])}/{int(s['runs']):<3} {s['error_after_m']:>14.3f} {s['rms_m']:>8.3f} "
             f"{s['max_excursion_m']:>8.3f} {s['settle_s']:>9.1f} {s['filter_rms_m']:>13.3f}"
+            f" {s['latency_state_to_send_ms']:>15.2f}"
         )
     return "\n".join(lines)
 

@@ -266,6 +266,14 @@ class FusionConfig:
     reacquire_frames: int = _p(
         3, "frames", 1, 100, "[tum] 3 consecutive good frames", "consecutive in-gate poses to take vision back"
     )
+    vision_inflate_frames: int = _p(
+        2,
+        "frames",
+        2,
+        1000,
+        "[estimate] two 1 % outliers in a row: 1e-4",
+        "while tracking, this many consecutive out-of-gate poses that agree inflate the covariance and are fused",
+    )
     vision_reset_frames: int = _p(
         15,
         "frames",

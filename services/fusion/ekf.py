@@ -24,7 +24,9 @@ Measurements (all at their sample time):
   - the first map ever: the world *is* the map: the pose is re-based on the first pose (reset_counter + 1).
   - a later map (the vision's reset_counter changed): the new map is aligned onto the current estimate (no jump),
     then re-acquired like a lost track.
-  - tracking: inside the gate → fused; outside → rejected (counted). No pose fused for `vision_lost_timeout_s`
+  - tracking: inside the gate → fused; outside → rejected (counted), except that `vision_inflate_frames`
+    consecutive rejected poses that agree with each other inflate the position/velocity covariance (the model
+    missed a force, e.g. a push) and are fused. No pose fused for `vision_lost_timeout_s`
     (sample time), or a `lost` report → navdata only (vision_lost), the covariance grows.
   - lost: `reacquire_frames` consecutive poses inside the (grown) gate → fused again; `vision_reset_frames`
     consecutive poses all outside it → the pose is re-based on vision (reset_counter + 1).
@@ -84,6 +86,7 @@ class Counters:
     vision_gated: int = 0
     vision_reacquired: int = 0
     vision_resets: int = 0
+    vision_inflations: int = 0
     map_alignments: int = 0
     yaw_jumps: int = 0
     floor_steps: int = 0
@@ -100,6 +103,7 @@ class Logic:
     last_vision_fused_ns: int = 0
     consistent: int = 0  # consecutive in-gate poses while lost
     rejected: int = 0  # consecutive out-of-gate poses
+    rejected_innovation: tuple[float, float, float] | None = None  # position innovation of the last rejected pose
     map_reset_counter: int | None = None
     last_nav_ns: int | None = None
     alt_seen: bool = False  # an altitude reading was used since start
@@ -448,14 +452,19 @@ class FusionFilter:
         inside = d2 <= cfg.gate_chi2
         if inside:
             L.rejected = 0
+            L.rejected_innovation = None
         else:
             L.rejected += 1
             L.counters.vision_gated += 1
         if L.tracking:
-            if inside:
-                self._apply(y, S_inv, PHt)
-                L.last_vision_fused_ns = s.t_ns
-                L.counters.vision_fused += 1
+            if not inside:
+                inflated = self._inflate_on_consistent_rejections(s, z, R, y)
+                if inflated is None:
+                    return
+                y, S_inv, PHt = inflated
+            self._apply(y, S_inv, PHt)
+            L.last_vision_fused_ns = s.t_ns
+            L.counters.vision_fused += 1
             return
         if inside:
             L.consistent += 1
@@ -469,6 +478,42 @@ class FusionFilter:
         L.consistent = 0
         if L.rejected >= cfg.vision_reset_frames:
             self._rebase_on_vision(z, R, frame_change=False)
+
+    def _inflate_on_consistent_rejections(
+        self, s: VisionSample, z: Array, R: Array, y: Array
+    ) -> tuple[Array, Array, Array] | None:
+        """While tracking, `vision_inflate_frames` consecutive poses outside the gate whose position innovations
+        agree with each other are not outliers: the model missed a force (a hand push, a collision) that navdata's
+        noisy speed cannot show at once. Instead of dropping them until vision is declared lost and the pose is
+        re-based ~0.6 s later, the position covariance grows by the innovation's excess and the velocity covariance
+        by the speed that would have built it up since the last fused pose (2·e/T: constant acceleration from rest),
+        and the pose is fused through the normal update. (y, S⁻¹, PHt) of the inflated update, or None: keep
+        rejecting (a lone outlier, or innovations that disagree)."""
+        cfg = self.cfg
+        L = self.logic
+        e = (float(y[0]), float(y[1]), float(y[2]))
+        prev = L.rejected_innovation
+        L.rejected_innovation = e
+        if L.rejected < cfg.vision_inflate_frames or prev is None:
+            return None
+        sigma = math.sqrt(float(R[0, 0] + R[1, 1] + R[2, 2]))
+        if math.dist(e, prev) > max(0.5 * math.hypot(*e), 3.0 * sigma):
+            return None
+        P = self.P
+        T = max((s.t_ns - L.last_vision_fused_ns) * 1e-9, 1.0 / 30.0)
+        for i, (ip, iv) in enumerate(((m.PX, m.VX), (m.PY, m.VY), (m.PZ, m.VZ))):
+            excess = e[i] * e[i] - (P[ip, ip] + R[i, i])
+            if excess > 0.0:
+                P[ip, ip] += excess
+                P[iv, iv] += excess * (2.0 / T) ** 2
+        y2, S, PHt = self._innovation(z, self.x[_VISION_IDX], _VISION_H, R, (5,))
+        S_inv = cast(Array, np.linalg.inv(S))
+        if float(y2 @ S_inv @ y2) > cfg.gate_chi2:  # not the position (e.g. the attitude disagrees): keep rejecting
+            return None
+        L.counters.vision_inflations += 1
+        L.rejected = 0
+        L.rejected_innovation = None
+        return y2, S_inv, PHt
 
     def _rebase_on_vision(self, z: Array, R: Array, frame_change: bool = True) -> None:
         """Jump the pose onto a visual pose: position and yaw from it, velocity and disturbance rotated with the

@@ -8,7 +8,9 @@ fusion service would receive, in arrival order, with bus-clock timestamps:
   `t_sample_ns` the sample's time (the sim hands samples out 60 ms late, as the WiFi link does);
 - `vision/pose`: an *oracle* tracker — the true camera pose at t − latency (135 ms: 120 ms video + 15 ms tracking)
   with Gaussian noise (σ 5 mm, 0.17° by default) and that covariance in the message; optional blackouts (quality
-  `lost`), outliers and a map scale (map units = metres / scale);
+  `lost`), outliers and a map scale (map units = metres / scale). Or (`tracker=`) the simulator's own stand-in,
+  services/sim/oracle.py `OracleVision` as `dronestab sim --oracle-vision` runs it: noise growing with the scene
+  depth, 120 ms + 15 ± 5 ms late, stamped at mid-exposure, random dropouts and bursts of lost frames;
 - `control/command`: what the pilot sends, in the project's conventions; the drone gets the same command through
   the link's conversion (`command_to_pcmd`) and applies it 60 ms later.
 
@@ -42,10 +44,12 @@ from services.link.convert import command_to_pcmd, navdata_to_message
 from services.link.navdata import CtrlStateMajor, OptionTag
 from services.sim.config import CALM_AIR, INDOOR_WIND, SimConfig, WindConfig
 from services.sim.drone import SimDrone, Truth
-from services.sim.model import SimModel
+from services.sim.model import EXPOSURE_S, SimModel
+from services.sim.oracle import OracleVision
 
 T0_NS = 1_700_000_000_000_000_000  # bus clock at simulation time 0 (an arbitrary wall-clock instant)
-COMMAND_RATE_HZ = 30.0  # the control service's rate
+COMMAND_RATE_HZ = 30.0  # the pilots' command rate
+FRAME_PERIOD_S = 1.0 / 30.0  # camera exposures for `tracker`
 Pilot = Callable[[float, Truth], "tuple[float, float, float, float] | None"]
 Kind = Literal["navdata", "vision", "command"]
 
@@ -233,8 +237,11 @@ def simulate(
     config: SimConfig | None = None,
     yaw0_rad: float = 0.3,
     pilot_during_takeoff: bool = False,
+    tracker: OracleVision | None = None,
 ) -> SimRun:
-    """Take off, fly `duration_s` after the take-off with `pilot` (default: waypoints), record the fusion inputs."""
+    """Take off, fly `duration_s` after the take-off with `pilot` (default: waypoints), record the fusion inputs.
+    `tracker`: the simulator's OracleVision produces the poses instead of `oracle` (which then only sets when
+    vision starts)."""
     cfg = config if config is not None else SimConfig()
     drone = SimDrone(cfg, CALM_AIR if calm else (wind or INDOOR_WIND), seed=seed, yaw_rad=yaw0_rad)
     model = SimModel(drone, renderer=None)
@@ -289,7 +296,16 @@ def simulate(
                     drone.on_pcmd(*pcmd)
                 events.append((sim_ns(t), "command", cmd))
         # Vision: the oracle's pose of the frame exposed `latency` ago arrives now.
-        if oracle is not None and vision_start is not None and t >= vision_start - 1e-9:
+        if tracker is not None and vision_start is not None and t >= vision_start - 1e-9:
+            if next_frame is None:
+                next_frame = t
+            if t >= next_frame - 1e-9:
+                next_frame += FRAME_PERIOD_S
+                mid = EXPOSURE_S / 2
+                tracker.on_exposure(drone.camera_pose(-mid), t - mid, sim_ns(t - mid), seq)
+                seq += 1
+            events.extend((sim_ns(t), "vision", pose) for pose in tracker.due(t))
+        elif oracle is not None and vision_start is not None and t >= vision_start - 1e-9:
             if next_frame is None:
                 next_frame = t
             if t >= next_frame - 1e-9:

@@ -35,6 +35,7 @@ log = logging.getLogger(__name__)
 NAVDATA_TRIGGER = b"\x01\x00\x00\x00"  # what the SDK sends (any datagram works)
 NS_PER_MS = 1_000_000
 NS_PER_S = 1_000_000_000
+SEND_LATENCY_WINDOW = 512  # commands kept for the command → PCMD latency statistic
 Major = nd.CtrlStateMajor
 
 
@@ -115,6 +116,8 @@ class LinkCore:
         self._oneshots_sent_ns: int | None = None  # when the last one-shot (FTRIM, CALIB) went out
         self._command: ControlCommand | None = None
         self._command_receipt_ns = 0
+        self._command_sent: ControlCommand | None = None  # the last command that went out in a PCMD
+        self._send_latency_ns: deque[int] = deque(maxlen=SEND_LATENCY_WINDOW)
         self.navdata_mode = "none"
 
     # --- navdata -------------------------------------------------------------------------------------------
@@ -247,6 +250,13 @@ class LinkCore:
             self._command = cmd
             self._command_receipt_ns = receipt_ns
 
+    def send_latency_ms(self) -> float | None:
+        """[ms] Median time from a control/command's publication (its t_pub_ns) to the first AT datagram carrying
+        it, over the last SEND_LATENCY_WINDOW commands (None before any)."""
+        with self._lock:
+            data = sorted(self._send_latency_ns)
+        return data[len(data) // 2] / 1e6 if data else None
+
     def count_rejected_command(self) -> None:
         with self._lock:
             self.counters.commands_rejected += 1
@@ -296,6 +306,11 @@ class LinkCore:
                 cmds.append(enc.ref(takeoff=self._takeoff_wanted and not emergency, emergency=emergency))
             pcmd = self._fresh_pcmd(now_ns)
             cmds.append(enc.hover() if pcmd is None else enc.pcmd(*pcmd))
+            cmd = self._command
+            if cmd is not None and cmd is not self._command_sent:  # a new command's first PCMD
+                self._command_sent = cmd
+                if cmd.t_pub_ns > 0:
+                    self._send_latency_ns.append(now_ns - cmd.t_pub_ns)
             if self._comwdg_due:
                 cmds.append(enc.comwdg())
                 self._comwdg_due = False

@@ -7,8 +7,10 @@ the PaVE parser, clock mapping, publishing, ops — is the same code for the dro
 
 Threads (all daemon, all stopped by `stop()`):
 - navdata: receives navdata from the drone, feeds LinkCore, publishes `link/navdata` (`handle_navdata`);
-- sender: every 1/send_rate_hz sends the AT datagrams of one LinkCore tick to UDP 5556, and the navdata trigger
-  when navdata is silent (`send_tick`);
+- sender: sends the AT datagrams of one LinkCore tick to UDP 5556, and the navdata trigger when navdata is silent
+  (`send_tick`), at once when a new `control/command` arrives (the bus callback wakes it: a command leaves within
+  a fraction of a millisecond instead of waiting up to a sender period) and otherwise every 1/send_rate_hz (REF,
+  keep-alive, hover when the command is stale, the config handshake), 1.5 periods after the last command;
 - video: TCP 5555 client with reconnect; PaVE records → `link/video` (one access unit per message,
   `handle_video_bytes`);
 - status: publishes `link/status` every status_period_s.
@@ -146,6 +148,9 @@ class UdpTcpTransport:
         self._at_sock.close()
 
 
+KEEPALIVE_AFTER_COMMAND = 1.5  # [sender periods] after a command-triggered send, the next periodic tick
+
+
 class LinkService:
     """Runs one drone connection on the bus. `clock_ns` is the bus clock (time.time_ns); `transport` is the drone
     (default: the real sockets, `UdpTcpTransport(cfg)`)."""
@@ -165,6 +170,7 @@ class LinkService:
         self.now_ns = clock_ns
         self.core = LinkCore(cfg)
         self._stop = threading.Event()
+        self._wake = threading.Event()  # a new command for the sender thread
         self._threads: list[threading.Thread] = []
         self._pub_navdata = bus.publisher("link/navdata", Navdata)
         self._pub_video = bus.publisher("link/video", VideoFrame)
@@ -214,6 +220,7 @@ class LinkService:
 
     def stop(self) -> None:
         self._stop.set()
+        self._wake.set()
         for t in self._threads:
             t.join(timeout=2.0)
         # Last words to the drone: hover (never leave a motion command as the last one sent).
@@ -291,7 +298,11 @@ class LinkService:
             if delay < -period:  # fell behind (suspended?): do not burst to catch up
                 next_t = time.monotonic()
                 delay = 0.0
-            self._stop.wait(max(delay, 0.0))
+            if self._wake.wait(max(delay, 0.0)):  # a new command: send it now ...
+                self._wake.clear()
+                # ... and the next periodic tick only 1.5 periods later: while commands flow (at any rate) they
+                # pace the sender, and a command a little late does not get a keep-alive tick just before it
+                next_t = time.monotonic() + KEEPALIVE_AFTER_COMMAND * period - period
 
     def _video_loop(self) -> None:
         first = True
@@ -365,6 +376,7 @@ class LinkService:
                 hover_fallbacks=c.hover_fallbacks,
                 commands_rejected=c.commands_rejected + self.bus.stats.bad["control/command"],
                 clock_offset_ns=self.core.clock.offset_ns,
+                command_send_latency_ms=self.core.send_latency_ms(),
                 last_error=c.last_error,
             )
             self._pub_status.put(status)
@@ -373,6 +385,7 @@ class LinkService:
     # --- bus callbacks -------------------------------------------------------------------------------------
     def _on_command(self, cmd: ControlCommand) -> None:
         self.core.set_command(cmd, self.now_ns())
+        self._wake.set()  # the sender thread (if this process runs one) sends it at once
 
     # --- operator requests ---------------------------------------------------------------------------------
     def _precheck(self, verb: str) -> OpsReply | None:

@@ -136,7 +136,7 @@ def test_default_config_values_and_describe() -> None:
     assert cfg.xy.ki == 0.0  # the paper: I = 0
     assert max(abs(cfg.xy.out_min), cfg.xy.out_max, abs(cfg.z.out_min), cfg.z.out_max) <= 1.0
     assert cfg.z.out_min < 0 < cfg.z.out_max
-    assert cfg.rate_hz == 30.0
+    assert cfg.rate_hz == 50.0  # every 50 Hz fusion state answered at once
     assert cfg.safety.max_state_age_s == 0.3
     assert cfg.model.euler_angle_max_rad == pytest.approx(math.radians(12.0))
     d = cfg.describe()

@@ -31,9 +31,9 @@ def loops():
 
 def test_delays_from_the_config() -> None:
     cfg = ControlConfig()
-    assert residual_delay_s(cfg.model, cfg.rate_hz) == pytest.approx(0.5 / 30)  # 0.2 s fully predicted
-    assert full_delay_s(cfg.model, cfg.rate_hz) == pytest.approx(0.2 + 0.5 / 30)
-    assert residual_delay_s(cfg.model, cfg.rate_hz, 0.3) == pytest.approx(0.1 + 0.5 / 30)
+    assert residual_delay_s(cfg.model, cfg.rate_hz) == pytest.approx(0.5 / 50)  # 0.2 s fully predicted
+    assert full_delay_s(cfg.model, cfg.rate_hz) == pytest.approx(0.2 + 0.5 / 50)
+    assert residual_delay_s(cfg.model, cfg.rate_hz, 0.3) == pytest.approx(0.1 + 0.5 / 50)
 
 
 def test_default_gains_keep_45_degrees_of_phase_margin(loops) -> None:

@@ -138,3 +138,34 @@ def test_demo_rate_navdata_is_enough(flight: SimRun) -> None:
     assert np.linalg.norm(core.filter.x[:3] - flight.truth_position[k]) < 0.02
     assert np.linalg.norm(core.filter.x[3:6] - flight.truth_velocity[k]) < 0.1
     assert isinstance(nav[0][2], Navdata)
+
+
+@pytest.fixture(scope="module")
+def tracked_flight() -> SimRun:
+    """A flight with the simulator's own stand-in tracker (services/sim/oracle.py, as `dronestab sim
+    --oracle-vision` runs it in the college room): depth-dependent noise (~1 cm at the far wall), 135 ± 5 ms late,
+    3 % dropouts and bursts of 10 lost frames. Generated deterministically (seeded) each time: a golden replay."""
+    from services.sim.oracle import OracleVision
+    from services.sim.scene import load_scene
+
+    return simulate(15.0, seed=2, tracker=OracleVision(load_scene("college-room"), seed=2))
+
+
+def test_filter_is_consistent_on_the_simulators_tracker(tracked_flight: SimRun) -> None:
+    """NEES of position and velocity inside the two-sided 95 % χ²(3) band for ≥ 90 % of the samples, with the
+    poses as noisy, late and gappy as the hold experiment's."""
+    run = tracked_flight
+    poses = [m for _, k, m in run.events if k == "vision"]
+    frames = (run.truth_t_ns[-1] - run.vision_start_ns) / 1e9 * 30.0
+    assert 0.85 * frames < len(poses) < 0.99 * frames  # the dropouts are there
+    r = replay(run, FusionConfig())
+    assert len(r.nees_position) > 1500
+    assert _in_band(r.nees_position) >= 0.90, _in_band(r.nees_position)
+    assert _in_band(r.nees_velocity) >= 0.90, _in_band(r.nees_velocity)
+    # neither over- nor under-confident (a 3-dof NEES averages 3): a vision covariance floor of 3 cm gives 1.6, five
+    # times the velocity process noise 1.7
+    assert 2.0 < r.nees_position.mean() < 4.5
+    assert 2.0 < r.nees_velocity.mean() < 4.5
+    counters = r.core.filter.logic.counters
+    assert counters.vision_resets == 1  # only the first map: no re-base after the bursts
+    assert counters.vision_fused >= 0.97 * len(poses)
