@@ -15,7 +15,8 @@ The JSON has every run and the medians per mode; a PNG (top view + error over ti
 
 Modes (the baselines, in one run): `onboard` — PCMD flag 0, the firmware's hover on its bottom camera;
 `navdata` — our fusion + control with no visual pose; `oracle` — the simulator's stand-in visual pose;
-`vision` — the real vision service (once it exists).
+`vision` — the real vision service (tracker + mapper processes), after the paper's map initialisation
+(`ops/init`: keyframe, 10 cm to the right, keyframe).
 """
 
 from __future__ import annotations
@@ -37,8 +38,10 @@ import numpy as np
 
 from dronestab.bus import Bus, BusOptions, open_router
 from schemas import ControlCommand, ControlStatus, FusionState, LinkStatus, Navdata, OpsRequest, SimTruth
+from schemas.geometry import Vec3
 
 MODES = ("onboard", "navdata", "oracle", "vision")
+HOLD_POINT_WINDOW_S = 2.0  # [s] the hold point is the mean true position over this long before the push
 METRICS = (
     "error_after_m",
     "rms_m",
@@ -167,6 +170,10 @@ def _fly(opts: HoldOptions, mode: str, seed: int, bus: Bus) -> RunResult:
     if not up.ok:
         return RunResult(mode, seed, False, f"takeoff: {up.message}")
     time.sleep(2.0)  # the firmware's climb settles
+    if mode == "vision":  # the paper's map initialisation: keyframe, 10 cm to the right, keyframe (ops/init)
+        init = bus.request("init", OpsRequest(verb="init", timeout_s=40.0), timeout_s=41.0)
+        if not init.ok:
+            return RunResult(mode, seed, False, f"init: {init.message}")
     if mode != "onboard":
         hold = bus.request("hold", OpsRequest(verb="hold", timeout_s=5.0), timeout_s=6.0)
         if not hold.ok:
@@ -178,7 +185,11 @@ def _fly(opts: HoldOptions, mode: str, seed: int, bus: Bus) -> RunResult:
             truths.append(t)
     if not truths:
         return RunResult(mode, seed, False, "no ground truth")
-    hold_point = truths[-1].T_world_body.position
+    # The hold point: where the drone hovered before the push — the mean of the true position over the last
+    # `HOLD_POINT_WINDOW_S` (one sample would carry the turbulence wander of that instant into every later error).
+    t_last = truths[-1].t_sample_ns
+    recent = [t.T_world_body.position for t in truths if t.t_sample_ns >= t_last - int(HOLD_POINT_WINDOW_S * 1e9)]
+    hold_point = Vec3(float(np.mean([p.x for p in recent])), float(np.mean([p.y for p in recent])), 0.0)
     push = bus.request("push", OpsRequest(verb="push", dx=0.0, dy=opts.push_m, timeout_s=2.0), timeout_s=3.0)
     if not push.ok:
         return RunResult(mode, seed, False, f"push: {push.message}")
