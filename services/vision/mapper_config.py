@@ -32,10 +32,9 @@ class BundleConfig:
     tukey_k: float = 4.685  # [sigmas] Tukey cut-off of the second phase (weight 0 beyond)
     huber_iterations: int = 8  # max LM iterations with Huber
     tukey_iterations: int = 6  # max LM iterations with Tukey (0: Huber only)
-    relative_error_tol: float = 1e-4  # [-] a phase stops when the error drops by less than this fraction
+    relative_error_tol: float = 1e-3  # [-] a phase stops when the cost drops by less than this fraction
     lambda_initial: float = 1e-4  # [-] LM initial damping
-    fixed_pose_sigma: float = 1e-6  # [m, rad] prior holding fixed keyframes (a strong prior, not a constraint)
-    scale_sigma_m: float = 1e-5  # [m] range prior holding the scale gauge (see bundle.py)
+    scale_sigma_rel: float = 1e-3  # [-] soft range prior of the scale gauge, x the distance (made exact afterwards)
     local_neighbours: int = 4  # adjustable keyframes besides the new one in local BA (PTAM: 4)
     cull_sigmas: float = 3.0  # [sigmas] observations reprojecting worse than this after BA are dropped
     min_observations: int = 2  # points left with fewer observations are marked bad
@@ -48,8 +47,7 @@ class BundleConfig:
         _in("tukey_iterations", self.tukey_iterations, 0, 200)
         _in("relative_error_tol", self.relative_error_tol, 0.0, 0.5)
         _in("lambda_initial", self.lambda_initial, 1e-12, 1e6)
-        _in("fixed_pose_sigma", self.fixed_pose_sigma, 1e-12, 1e-2, "m/rad")
-        _in("scale_sigma_m", self.scale_sigma_m, 1e-12, 1e-1, "m")
+        _in("scale_sigma_rel", self.scale_sigma_rel, 1e-9, 0.1)
         _in("local_neighbours", self.local_neighbours, 0, 50)
         _in("cull_sigmas", self.cull_sigmas, 1.0, 100.0, "sigmas")
         _in("min_observations", self.min_observations, 2, 100)
@@ -60,8 +58,12 @@ class InitConfig:
     """Two-keyframe map initialisation (init.py)."""
 
     n_levels: int = 4  # pyramid levels of the keyframes (PTAM: 4)
-    fast_threshold: int = 12  # [grey levels] FAST threshold
-    max_corners: int = 1000  # corners of keyframe 1 tracked into keyframe 2 (grid-spread best Shi-Tomasi)
+    fast_threshold: int = 12  # [grey levels] FAST threshold of the keyframes' corners (for the mapper/tracker)
+    # Correspondences: many, because two views of a shallow scene (a room's front wall) leave a near-ambiguity
+    # between a small camera pan and the depth (scale) that only many well-spread points resolve. Measured on
+    # college-room, 10 cm: ~350 corners (FAST 12) gave scale errors of 3-29 %, ~1500 (FAST 6) 0.3-1.3 %.
+    track_fast_threshold: int = 6  # [grey levels] FAST threshold of keyframe 1's corners that start the trails
+    max_corners: int = 2000  # corners of keyframe 1 tracked into keyframe 2 (grid-spread best Shi-Tomasi)
     keyframe_corners_per_level: int = 1500  # FAST corners kept per pyramid level of a keyframe (for the mapper)
     lk_window_px: int = 21  # [px] Lucas-Kanade window side
     lk_levels: int = 4  # LK pyramid levels (0-based max level + 1)
@@ -71,7 +73,9 @@ class InitConfig:
     ransac_confidence: float = 0.999  # [-]
     max_reprojection_px: float = 2.0  # [px] triangulated points must reproject this well in both keyframes
     min_point_parallax_deg: float = 0.3  # [deg] points with less parallax (ill-defined depth) are not kept
-    min_median_parallax_deg: float = 0.5  # [deg] below this the move is too small / a rotation: fail
+    min_median_parallax_deg: float = 0.5  # [deg] below this the move is too small for the scene depth: fail
+    min_rotation_residual_px: float = 0.5  # [px] a pure rotation explaining the tracks this well (median): fail
+    rotation_residual_ratio: float = 2.0  # [-] ... or less than this factor x the essential matrix's own residual
     min_tracked: int = 100  # correspondences needed after tracking
     min_inliers: int = 60  # essential-matrix inliers needed
     min_points: int = 50  # triangulated points needed (after BA and culling)
@@ -81,6 +85,7 @@ class InitConfig:
     def __post_init__(self) -> None:
         _in("n_levels", self.n_levels, 1, 6)
         _in("fast_threshold", self.fast_threshold, 1, 200, "grey levels")
+        _in("track_fast_threshold", self.track_fast_threshold, 1, 200, "grey levels")
         _in("max_corners", self.max_corners, 10, 20000)
         _in("keyframe_corners_per_level", self.keyframe_corners_per_level, 10, 20000)
         _in("lk_window_px", self.lk_window_px, 5, 101, "px")
@@ -92,6 +97,8 @@ class InitConfig:
         _in("max_reprojection_px", self.max_reprojection_px, 0.1, 20.0, "px")
         _in("min_point_parallax_deg", self.min_point_parallax_deg, 0.0, 30.0, "deg")
         _in("min_median_parallax_deg", self.min_median_parallax_deg, 0.0, 30.0, "deg")
+        _in("min_rotation_residual_px", self.min_rotation_residual_px, 0.0, 50.0, "px")
+        _in("rotation_residual_ratio", self.rotation_residual_ratio, 1.0, 100.0)
         _in("min_tracked", self.min_tracked, 8, 100000)
         _in("min_inliers", self.min_inliers, 8, 100000)
         _in("min_points", self.min_points, 5, 100000)

@@ -132,9 +132,10 @@ def test_keyframe_requests_without_frames_or_during_init_are_refused(world) -> N
     assert up is not None and up.event == "init_failed" and "without a first" in up.message
     assert core.state == "no_map" and core.init_result is not None and not core.init_result[0]
     # Start over properly, but rotate instead of moving sideways: the mapper refuses, the tracker starts over.
+    core.on_frame(renderer.render(T0), 3 * DT_NS, 3)
     first = core.request_keyframe()
     assert first.ok and _send(first.candidate, mapper, core) is None
-    core.on_frame(renderer.render(_pose(T0, 0.0, 0.0, math.radians(4.0))), 3 * DT_NS, 3)
+    core.on_frame(renderer.render(_pose(T0, 0.0, 0.0, math.radians(4.0))), 4 * DT_NS, 4)
     up = _send(core.request_keyframe().candidate, mapper, core)
     assert up is not None and up.event == "init_failed" and up.message, up
     assert core.state == "no_map"

@@ -1,0 +1,430 @@
+"""Map initialisation from two keyframes with a known baseline (PTAM's stereo initialisation, as in the paper).
+
+Procedure (the paper: the operator presses "init", the drone moves 10 cm to the right, "init" again):
+1. `Initialiser.start(kf1_image, camera, R_world_cam1)`: keyframe 1's pyramid and FAST corners (features.py); up to
+   `max_corners` level-0 corners, spread over the image by Shi-Tomasi score, start the correspondence trails.
+2. `add_frame(image)` (optional, any number): the trails are tracked frame to frame (pyramidal Lucas-Kanade with a
+   forward-backward check), as PTAM does with its intermediate frames; without it, `finish` tracks keyframe 1
+   directly into keyframe 2.
+3. `finish(kf2_image, camera2, baseline_m)`: track into keyframe 2, unproject both ends to undistorted normalised
+   coordinates (`camera.unproject`, any lens model; the second camera may differ, e.g. EuRoC cam1), five-point
+   essential matrix with RANSAC (`cv2.findEssentialMat` with an identity K, the threshold scaled from pixels by the
+   local focal length), `cv2.recoverPose`, degeneracy checks, triangulation with cheirality, parallax and
+   reprojection checks, then a bundle adjustment (bundle.py) with keyframe 1 fixed and the scale held by the
+   baseline.
+
+Degeneracy. A pure rotation (or a move too small for the scene depth) makes the essential matrix meaningless. Two
+tests, both on the essential-matrix inliers: a rotation-only model (the best rotation between the rays, Kabsch)
+leaves residual angles: if their median, in pixels, is below `min_rotation_residual_px`, or less than
+`rotation_residual_ratio` times the essential matrix's own median (Sampson) residual, a rotation explains the
+motion (measured on college-room: 0.09 px for a pure 3 deg rotation, 1.5 px for the 10 cm move, whose mean flow a
+rotation absorbs, leaving only the depth variation); and the triangulation angle (parallax) of each correspondence
+under the recovered relative pose must have a median of at least `min_median_parallax_deg` (10 cm at 3.5 m: 1.6 deg;
+1 cm: 0.16 deg). Each failure (too few tracks, inliers, points, too little parallax, a poor final BA) returns
+`InitResult(ok=False, reason=...)` and no map.
+
+Frames and scale. The map frame is gravity-aligned: its rotation is the caller's `R_world_cam1` (camera-to-world,
+from navdata roll/pitch, the camera mount and any yaw convention the caller wants), its origin keyframe 1's camera
+centre; keyframe 1 is `fixed`. The relative translation's norm is set to `baseline_m` (the drone's known move), so
+the map is metric: `Map.scale_metric = True`. `T_cam2_cam1` in the result maps keyframe-1 camera coordinates to
+keyframe-2 camera coordinates (OpenCV's recoverPose convention x2 = R x1 + t).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from services.vision.bundle import BundleResult, global_bundle_adjust, unproject_with_scale
+from services.vision.epipolar import parallax_deg, reprojection_px, triangulate
+from services.vision.features import Corners, build_pyramid, detect_fast
+from services.vision.map import Camera, Keyframe, Map
+from services.vision.mapper_config import BundleConfig, InitConfig
+from services.vision.se3 import inverse, make_pose
+
+FloatArray = npt.NDArray[np.float64]
+Image = npt.NDArray[np.uint8]
+
+
+def build_keyframe(
+    kf_id: int,
+    image: Image,
+    T_world_cam: npt.ArrayLike,
+    camera: Camera,
+    *,
+    n_levels: int = 4,
+    fast_threshold: int = 12,
+    corners_per_level: int | None = 1500,
+    fixed: bool = False,
+    frame_number: int = 0,
+    t_sample_ns: int = 0,
+) -> Keyframe:
+    """A keyframe with its image pyramid and FAST corners on every level (level pixels)."""
+    pyr = build_pyramid(image, n_levels)
+    corners: list[Corners] = []
+    for lv, im in enumerate(pyr):
+        n = None if corners_per_level is None else max(10, corners_per_level >> lv)
+        corners.append(detect_fast(im, fast_threshold, border_px=8, max_corners=n, grid_px=max(8, 32 >> lv)))
+    return Keyframe(
+        id=kf_id,
+        T_world_cam=np.asarray(T_world_cam, dtype=np.float64).copy(),
+        camera=camera,
+        pyramid=pyr,
+        corners=corners,
+        frame_number=frame_number,
+        t_sample_ns=t_sample_ns,
+        fixed=fixed,
+    )
+
+
+def _rotation(R: npt.ArrayLike) -> FloatArray:
+    M = np.asarray(R, dtype=np.float64).reshape(3, 3)
+    if not np.all(np.isfinite(M)):
+        raise ValueError("R_world_cam1 must be finite")
+    u, _, vt = np.linalg.svd(M)
+    Rn: FloatArray = u @ vt
+    if np.linalg.det(Rn) < 0 or np.abs(Rn - M).max() > 1e-3:
+        raise ValueError("R_world_cam1 must be a rotation matrix (orthonormal, det +1)")
+    return Rn
+
+
+def track_lk(prev: Image, nxt: Image, uv: FloatArray, config: InitConfig) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
+    """Pyramidal LK from `prev` to `nxt` with a forward-backward check: (new positions, ok). `nxt` is first given
+    `prev`'s global mean and contrast: LK minimises a plain SSD, and a gain/exposure difference (two cameras, or
+    auto-exposure between frames) biases and breaks it (EuRoC cam0 -> cam1: 568 -> 1013 of 2000 corners pass)."""
+    if len(uv) == 0:
+        return uv.copy(), np.zeros(0, dtype=bool)
+    nxt = _match_brightness(nxt, prev)
+    p0 = uv.astype(np.float32).reshape(-1, 1, 2)
+    win = (config.lk_window_px, config.lk_window_px)
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, config.lk_iterations, 0.01)
+    p1, st1, _ = cv2.calcOpticalFlowPyrLK(
+        prev, nxt, p0, p0.copy(), winSize=win, maxLevel=config.lk_levels - 1, criteria=crit
+    )
+    p0b, st2, _ = cv2.calcOpticalFlowPyrLK(
+        nxt, prev, p1, p0.copy(), winSize=win, maxLevel=config.lk_levels - 1, criteria=crit
+    )
+    fb = np.linalg.norm(p0b.reshape(-1, 2) - p0.reshape(-1, 2), axis=1)
+    out = p1.reshape(-1, 2).astype(np.float64)
+    h, w = nxt.shape
+    inside = (out[:, 0] >= 0) & (out[:, 0] <= w - 1) & (out[:, 1] >= 0) & (out[:, 1] <= h - 1)
+    ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb <= config.fb_max_px) & inside
+    return out, ok
+
+
+def _match_brightness(image: Image, reference: Image) -> Image:
+    """`image` with `reference`'s global mean and standard deviation (affine photometric normalisation)."""
+    mi, si = float(image.mean()), float(image.std())
+    mr, sr = float(reference.mean()), float(reference.std())
+    if si < 1e-6 or (abs(mi - mr) < 0.5 and abs(si - sr) < 0.5):
+        return image
+    out = np.clip((image.astype(np.float32) - mi) * (sr / si) + mr + 0.5, 0, 255)
+    return np.asarray(out, dtype=np.uint8)
+
+
+def _kabsch(a: FloatArray, b: FloatArray) -> FloatArray:
+    """Rotation R minimising sum |b - R a|^2 for unit vectors (N, 3)."""
+    H = a.T @ b
+    u, _, vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    R: FloatArray = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    return R
+
+
+def _angles_deg(a: FloatArray, b: FloatArray) -> FloatArray:
+    c = np.sum(a * b, axis=1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
+    out: FloatArray = np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+    return out
+
+
+@dataclass
+class InitResult:
+    """Outcome of `Initialiser.finish`. On failure ok is False, `reason` says why and `map` is None."""
+
+    ok: bool
+    reason: str = ""
+    map: Map | None = None
+    T_cam2_cam1: FloatArray | None = None  # metric relative pose (x2 = R x1 + t)
+    n_tracked: int = 0
+    n_inliers: int = 0
+    n_points: int = 0
+    median_parallax_deg: float = math.nan
+    rotation_only_residual_deg: float = math.nan  # median residual angle of the best pure rotation
+    essential_residual_px: float = math.nan  # median Sampson distance of the essential-matrix inliers
+    ba: BundleResult | None = None
+    time_ms: float = 0.0
+    stages_ms: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class _Start:
+    image: Image
+    camera: Camera
+    R_world_cam1: FloatArray
+    uv1: FloatArray  # (N, 2) level-0 corners of keyframe 1
+    cur: FloatArray  # (N, 2) their current positions along the trails
+    alive: npt.NDArray[np.bool_]
+    prev: Image
+    frame_number: int
+    t_sample_ns: int
+
+
+class Initialiser:
+    """Two-keyframe map initialisation (see the module docstring). One `start`, any `add_frame`s, one `finish`."""
+
+    def __init__(self, config: InitConfig | None = None, bundle_config: BundleConfig | None = None):
+        self.config = config or InitConfig()
+        self.bundle_config = bundle_config or BundleConfig(
+            huber_iterations=40, tukey_iterations=10, relative_error_tol=1e-6
+        )
+        self._start: _Start | None = None
+        self._tri: tuple[FloatArray, FloatArray, FloatArray] | None = None  # (uv1, uv2, p_cam1) of the last geometry
+
+    @property
+    def started(self) -> bool:
+        return self._start is not None
+
+    @property
+    def n_alive(self) -> int:
+        """Trails still tracked."""
+        return 0 if self._start is None else int(self._start.alive.sum())
+
+    def start(
+        self,
+        kf1_image: Image,
+        camera: Camera,
+        R_world_cam1: npt.ArrayLike,
+        *,
+        frame_number: int = 0,
+        t_sample_ns: int = 0,
+    ) -> int:
+        """Take keyframe 1; returns the number of corners whose trails start."""
+        cfg = self.config
+        if kf1_image.shape != (camera.height, camera.width):
+            raise ValueError(f"image {kf1_image.shape} does not match the camera's {camera.height}x{camera.width}")
+        R = _rotation(R_world_cam1)
+        c = detect_fast(kf1_image, cfg.track_fast_threshold, border_px=10, max_corners=cfg.max_corners, grid_px=24)
+        img = np.ascontiguousarray(kf1_image)
+        self._start = _Start(
+            img, camera, R, c.uv.copy(), c.uv.copy(), np.ones(len(c.uv), dtype=bool), img, frame_number, t_sample_ns
+        )
+        return len(c.uv)
+
+    def add_frame(self, image: Image) -> int:
+        """Track the trails into an intermediate frame; returns how many are still alive."""
+        s = self._require()
+        idx = np.flatnonzero(s.alive)
+        new, ok = track_lk(s.prev, image, s.cur[idx], self.config)
+        s.cur[idx[ok]] = new[ok]
+        s.alive[idx[~ok]] = False
+        s.prev = np.ascontiguousarray(image)
+        return int(s.alive.sum())
+
+    def reset(self) -> None:
+        self._start = None
+
+    def _require(self) -> _Start:
+        if self._start is None:
+            raise RuntimeError("Initialiser.start() first")
+        return self._start
+
+    def finish(
+        self,
+        kf2_image: Image,
+        camera2: Camera | None = None,
+        baseline_m: float = 0.1,
+        *,
+        frame_number: int = 0,
+        t_sample_ns: int = 0,
+    ) -> InitResult:
+        """Take keyframe 2 after a move of `baseline_m` [m] and build the map (or fail with a reason)."""
+        t0 = time.perf_counter()
+        s = self._require()
+        cam2 = camera2 or s.camera
+        if kf2_image.shape != (cam2.height, cam2.width):
+            raise ValueError(f"image {kf2_image.shape} does not match the camera's {cam2.height}x{cam2.width}")
+        if not (math.isfinite(baseline_m) and baseline_m > 0):
+            raise ValueError(f"baseline_m = {baseline_m} m must be > 0")
+        stages: dict[str, float] = {}
+        idx = np.flatnonzero(s.alive)
+        uv2_all, ok = track_lk(s.prev, kf2_image, s.cur[idx], self.config)
+        idx, uv2 = idx[ok], uv2_all[ok]
+        uv1 = s.uv1[idx]
+        stages["track"] = (time.perf_counter() - t0) * 1e3
+        res = self._geometry(uv1, uv2, s.camera, cam2, baseline_m)
+        res.stages_ms = stages
+        if res.ok:
+            t1 = time.perf_counter()
+            assert res.T_cam2_cam1 is not None
+            self._build_map(res, s, kf2_image, cam2, baseline_m, frame_number, t_sample_ns)
+            stages["map+ba"] = (time.perf_counter() - t1) * 1e3
+        res.time_ms = (time.perf_counter() - t0) * 1e3
+        if res.ok:
+            self._start = None
+        return res
+
+    # --- geometry ---------------------------------------------------------------------------------------------------
+
+    def _geometry(self, uv1: FloatArray, uv2: FloatArray, cam1: Camera, cam2: Camera, baseline: float) -> InitResult:
+        cfg = self.config
+        res = InitResult(ok=False, n_tracked=len(uv1))
+        if len(uv1) < cfg.min_tracked:
+            res.reason = f"too few correspondences tracked into keyframe 2: {len(uv1)} < {cfg.min_tracked}"
+            return res
+        xy1, s1 = unproject_with_scale(cam1, uv1)
+        xy2, s2 = unproject_with_scale(cam2, uv2)
+        good = np.all(np.isfinite(xy1), axis=1) & np.all(np.isfinite(xy2), axis=1)
+        uv1, uv2, xy1, xy2 = uv1[good], uv2[good], xy1[good], xy2[good]
+        if len(uv1) < cfg.min_tracked:
+            res.reason = f"too few correspondences inside the lens model: {len(uv1)} < {cfg.min_tracked}"
+            return res
+        f_eff = 1.0 / float(np.median(np.r_[s1[good], s2[good]]))  # [px per normalised unit]
+        thr = cfg.ransac_threshold_px / f_eff
+        E, mask = cv2.findEssentialMat(
+            xy1, xy2, np.eye(3), method=cv2.RANSAC, prob=cfg.ransac_confidence, threshold=thr, maxIters=2000
+        )
+        if E is None or E.shape != (3, 3) or mask is None:
+            res.reason = "essential matrix estimation failed (degenerate correspondences)"
+            return res
+        inl = mask.ravel().astype(bool)
+        res.n_inliers = int(inl.sum())
+        if res.n_inliers < cfg.min_inliers:
+            res.reason = f"too few essential-matrix inliers: {res.n_inliers} < {cfg.min_inliers}"
+            return res
+        rays1 = np.c_[xy1, np.ones(len(xy1))]
+        rays2 = np.c_[xy2, np.ones(len(xy2))]
+        rays1 /= np.linalg.norm(rays1, axis=1, keepdims=True)
+        rays2 /= np.linalg.norm(rays2, axis=1, keepdims=True)
+        R_rot = _kabsch(rays1[inl], rays2[inl])
+        res.rotation_only_residual_deg = float(np.median(_angles_deg((R_rot @ rays1[inl].T).T, rays2[inl])))
+        rot_px = math.radians(res.rotation_only_residual_deg) * f_eff
+        h1 = np.c_[xy1[inl], np.ones(int(inl.sum()))]
+        h2 = np.c_[xy2[inl], np.ones(int(inl.sum()))]
+        Ex1 = h1 @ E.T
+        Etx2 = h2 @ E
+        num = np.sum(h2 * Ex1, axis=1) ** 2
+        den = Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2
+        res.essential_residual_px = float(np.median(np.sqrt(num / np.maximum(den, 1e-300)))) * f_eff  # Sampson
+        if rot_px < cfg.min_rotation_residual_px or rot_px < cfg.rotation_residual_ratio * res.essential_residual_px:
+            res.reason = (
+                f"pure rotation: a rotation alone explains the motion to {rot_px:.2f} px (median), hardly worse than "
+                f"the essential matrix ({res.essential_residual_px:.2f} px); the camera must translate (move "
+                "sideways) between the keyframes"
+            )
+            return res
+        _, R, t_unit, pose_mask = cv2.recoverPose(E, xy1, xy2, np.eye(3), mask=mask.copy())
+        inl = inl & (pose_mask.ravel() > 0)
+        res.n_inliers = int(inl.sum())
+        if res.n_inliers < cfg.min_inliers:
+            res.reason = f"too few inliers in front of both cameras: {res.n_inliers} < {cfg.min_inliers}"
+            return res
+        t = np.asarray(t_unit, dtype=np.float64).ravel()
+        t = t / max(float(np.linalg.norm(t)), 1e-12) * baseline
+        T21 = make_pose(R, t)
+        par_all = _angles_deg((R @ rays1[inl].T).T, rays2[inl])
+        res.median_parallax_deg = float(np.median(par_all))
+        if res.median_parallax_deg < cfg.min_median_parallax_deg:
+            res.reason = (
+                f"too little parallax: median {res.median_parallax_deg:.2f} deg < {cfg.min_median_parallax_deg} deg "
+                "(baseline too small for the scene depth)"
+            )
+            return res
+        # Triangulate in keyframe-1 coordinates.
+        T_c1 = np.eye(4)
+        T_c2 = inverse(T21)  # camera 2 in camera-1 coordinates
+        sel = np.flatnonzero(inl)
+        p = triangulate(T_c1, xy1[sel], T_c2, xy2[sel])
+        with np.errstate(invalid="ignore"):
+            z1 = p[:, 2]
+            z2 = (p @ R.T + t)[:, 2]
+            par = parallax_deg(p, T_c1[:3, 3], T_c2[:3, 3])
+            e1 = reprojection_px(T_c1, cam1, p, uv1[sel])
+            e2 = reprojection_px(T_c2, cam2, p, uv2[sel])
+            keep = (
+                np.all(np.isfinite(p), axis=1)
+                & (z1 > 0)
+                & (z2 > 0)
+                & (par >= cfg.min_point_parallax_deg)
+                & (e1 <= cfg.max_reprojection_px)
+                & (e2 <= cfg.max_reprojection_px)
+                & (np.linalg.norm(p, axis=1) <= cfg.max_depth_baselines * baseline)
+            )
+        res.n_points = int(keep.sum())
+        if res.n_points < cfg.min_points:
+            res.reason = f"too few triangulated points: {res.n_points} < {cfg.min_points}"
+            return res
+        res.ok = True
+        res.T_cam2_cam1 = T21
+        self._tri = (uv1[sel][keep], uv2[sel][keep], p[keep])
+        return res
+
+    def _build_map(
+        self,
+        res: InitResult,
+        s: _Start,
+        kf2_image: Image,
+        cam2: Camera,
+        baseline: float,
+        frame_number: int,
+        t_sample_ns: int,
+    ) -> None:
+        cfg = self.config
+        assert res.T_cam2_cam1 is not None and self._tri is not None
+        uv1, uv2, p_c1 = self._tri
+        T_w_c1 = make_pose(s.R_world_cam1, np.zeros(3))
+        T_w_c2 = T_w_c1 @ inverse(res.T_cam2_cam1)
+        m = Map()
+        k1 = build_keyframe(
+            m.new_keyframe_id(),
+            s.image,
+            T_w_c1,
+            s.camera,
+            n_levels=cfg.n_levels,
+            fast_threshold=cfg.fast_threshold,
+            corners_per_level=cfg.keyframe_corners_per_level,
+            fixed=True,
+            frame_number=s.frame_number,
+            t_sample_ns=s.t_sample_ns,
+        )
+        m.add_keyframe(k1)
+        k2 = build_keyframe(
+            m.new_keyframe_id(),
+            kf2_image,
+            T_w_c2,
+            cam2,
+            n_levels=cfg.n_levels,
+            fast_threshold=cfg.fast_threshold,
+            corners_per_level=cfg.keyframe_corners_per_level,
+            frame_number=frame_number,
+            t_sample_ns=t_sample_ns,
+        )
+        m.add_keyframe(k2)
+        p_w = p_c1 @ s.R_world_cam1.T
+        for a, b, p in zip(uv1, uv2, p_w, strict=True):
+            mp = m.add_point(p, k1.id, 0, a)
+            mp.observations[k1.id] = a.copy()
+            mp.observations[k2.id] = b.copy()
+        m.scale_metric = True
+        ba = global_bundle_adjust(m, config=self.bundle_config)
+        res.ba = ba
+        n = len(m.points)
+        res.n_points = n
+        if n < cfg.min_points:
+            res.ok, res.reason = False, f"too few points after bundle adjustment and culling: {n} < {cfg.min_points}"
+            return
+        if not ba.final_inlier_rms_px <= cfg.max_final_rms_px:
+            res.ok = False
+            res.reason = f"bundle adjustment ended at {ba.final_inlier_rms_px:.2f} px RMS > {cfg.max_final_rms_px} px"
+            return
+        # The relative pose after BA (scale held at the baseline by the gauge).
+        res.T_cam2_cam1 = inverse(k2.T_world_cam) @ k1.T_world_cam
+        d = float(np.linalg.norm(k2.centre - k1.centre))
+        if abs(d - baseline) > 1e-3 * baseline:
+            res.ok, res.reason = False, f"scale gauge broke: keyframe distance {d:.4f} m != baseline {baseline} m"
+            return
+        res.map = m
