@@ -227,8 +227,12 @@ class Bus:
         return topics.key(self.drone_id, topic)
 
     # --- publish -------------------------------------------------------------------------------------------
-    def publisher(self, topic: str, msg_type: type[M] | None = None, *, express: bool = False) -> TypedPublisher[M]:
-        """A typed publisher for a topic of the DESIGN table (type checked against the table)."""
+    def publisher(
+        self, topic: str, msg_type: type[M] | None = None, *, express: bool = False, lossless: bool = False
+    ) -> TypedPublisher[M]:
+        """A typed publisher for a topic of the DESIGN table (type checked against the table). Streams drop a sample
+        when the transmit queue is full (a newer one follows); `lossless` publishers (keyframe candidates, map
+        snapshots: rare, large, each one needed) block until it has room instead."""
         expected = topics.TOPICS.get(topic)
         msg_type = msg_type or expected  # type: ignore[assignment]
         if msg_type is None:
@@ -237,7 +241,7 @@ class Bus:
             raise BusError(f"topic {topic} carries {expected.__name__}, not {msg_type.__name__}")
         pub = self.session.declare_publisher(
             self.key(topic),
-            congestion_control=zenoh.CongestionControl.DROP,
+            congestion_control=zenoh.CongestionControl.BLOCK if lossless else zenoh.CongestionControl.DROP,
             priority=zenoh.Priority.INTERACTIVE_HIGH if express else zenoh.Priority.DATA,
             express=express,
         )

@@ -165,11 +165,7 @@ def cmd_ctl(args: argparse.Namespace) -> int:
     from dronestab.bus import Bus
     from services.ops import ctl
 
-    try:
-        values = [float(v) for v in args.values]
-    except ValueError:
-        print(f"dronestab ctl {args.verb}: arguments must be numbers, got {' '.join(args.values)}", file=sys.stderr)
-        return 2
+    values = list(args.values)
     if args.verb != "status":
         try:
             ctl.build_request(args.verb, values, args.timeout)
@@ -500,9 +496,9 @@ def build_parser() -> argparse.ArgumentParser:
     ctl_p.add_argument(
         "verb",
         choices=("takeoff", "land", "emergency", "trim", "calibrate_magneto", "init", "keyframe", "hold", "goto",
-                 "push", "status"),
+                 "push", "camera", "status"),
     )  # fmt: skip
-    ctl_p.add_argument("values", nargs="*", help="goto X Y Z YAW_DEG | push DX DY")
+    ctl_p.add_argument("values", nargs="*", help="goto X Y Z YAW_DEG | push DX DY | camera normal|covered|frozen")
     ctl_p.add_argument("--timeout", type=float, default=10.0, help="[s] how long the service may take (default 10)")
     _add_bus_args(ctl_p)
     ctl_p.set_defaults(func=cmd_ctl)

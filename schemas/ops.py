@@ -11,7 +11,18 @@ from typing import Annotated, Literal
 from schemas.base import Message, doc
 
 OpsVerb = Literal[
-    "takeoff", "land", "emergency", "trim", "calibrate_magneto", "init", "keyframe", "hold", "goto", "push", "status"
+    "takeoff",
+    "land",
+    "emergency",
+    "trim",
+    "calibrate_magneto",
+    "init",
+    "keyframe",
+    "hold",
+    "goto",
+    "push",
+    "camera",
+    "status",
 ]
 
 
@@ -25,6 +36,9 @@ class OpsRequest(Message, frozen=True, kw_only=True):
     yaw: Annotated[float | None, doc("[rad] goto target")] = None
     dx: Annotated[float | None, doc("[m] push displacement (simulator)")] = None
     dy: Annotated[float | None, doc("[m] push displacement (simulator)")] = None
+    camera: Annotated[
+        Literal["normal", "covered", "frozen"] | None, doc("camera fault to simulate (simulator only)")
+    ] = None
     timeout_s: Annotated[float, doc("[s] how long the service may take before replying with an error")] = 10.0
     requester: Annotated[str, doc("who asks (cli, teleop, supervisor)")] = ""
 

@@ -60,6 +60,7 @@ OPS_VERBS: Final = (
     "hold",
     "goto",
     "push",
+    "camera",
     "status",
 )
 

@@ -378,11 +378,14 @@ class Goto(Behaviour):
 
 
 class BaselineMove(Goto):
-    """Move `right_m` to the right of where it starts (body −y at the starting yaw), same height and yaw."""
+    """Move `right_m` to the right of where it starts (body −y at the starting yaw) and `up_m` up, same yaw."""
 
-    def __init__(self, right_m: float, cfg: GotoConfig, *, speed_m_s: float, uses_vision: bool, mode: str) -> None:
+    def __init__(
+        self, right_m: float, cfg: GotoConfig, *, speed_m_s: float, uses_vision: bool, mode: str, up_m: float = 0.0
+    ) -> None:
         super().__init__(None, cfg, speed_m_s=speed_m_s, uses_vision=uses_vision, mode=mode)
         self.right_m = right_m
+        self.up_m = up_m
 
     def _goal_for(self, here: StateVector) -> Target:
         if self.goal is not None:
@@ -390,7 +393,10 @@ class BaselineMove(Goto):
         # Body y (left) in the world is (−sin ψ, cos ψ): to the right is (sin ψ, −cos ψ).
         yaw = wrap_angle(here.yaw)
         return Target(
-            x=here.x + self.right_m * math.sin(yaw), y=here.y - self.right_m * math.cos(yaw), z=here.z, yaw=yaw
+            x=here.x + self.right_m * math.sin(yaw),
+            y=here.y - self.right_m * math.cos(yaw),
+            z=here.z + self.up_m,
+            yaw=yaw,
         )
 
 
@@ -505,12 +511,18 @@ class RequestKeyframe(Hold):
 
 def init_program_steps(port: OpsPort, init: InitConfig, goto: GotoConfig) -> list[Behaviour]:
     """The automatic map initialisation (the paper's manual procedure, automated as tum's autoInit): hold still,
-    keyframe 1, move the known baseline to the right on navdata-only state, hold still, keyframe 2."""
+    keyframe 1, move the known baseline to the right and up on navdata-only state, hold still, keyframe 2."""
     settle = {"uses_vision": False, "mode": "init"}
     return [
         Settle(init.settle_min_s, init.settle_max_s, init.settle_speed_m_s, **settle),  # type: ignore[arg-type]
         RequestKeyframe(port, init.keyframe_timeout_s, "first", **settle),  # type: ignore[arg-type]
-        BaselineMove(init.baseline_right_m, goto, speed_m_s=init.baseline_speed_m_s, **settle),  # type: ignore[arg-type]
+        BaselineMove(
+            init.baseline_right_m,
+            goto,
+            speed_m_s=init.baseline_speed_m_s,
+            up_m=init.baseline_up_m,
+            **settle,  # type: ignore[arg-type]
+        ),
         Settle(init.settle_min_s, init.settle_max_s, init.settle_speed_m_s, **settle),  # type: ignore[arg-type]
         RequestKeyframe(port, init.keyframe_timeout_s, "second", **settle),  # type: ignore[arg-type]
     ]

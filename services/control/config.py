@@ -222,6 +222,10 @@ class InitConfig:
     baseline_right_m: float = 0.10
     """[m] -2–2. The known baseline: move this far to the right (body −y) between the keyframes; negative = left.
     [paper] "move the drone 10 cm to the right"."""
+    baseline_up_m: float = 0.15
+    """[m] -0.5–0.5. ... and this far up at the same time. The vision service fixes the map's scale from the
+    altitude change (the ultrasound altimeter is precise; the navdata velocities that give the sideways part drift,
+    measured: a 25 cm true move read as 17 cm), as tum_ardrone's autoInit climbs for the same reason. [tum]"""
     baseline_speed_m_s: float = 0.1
     """[m/s] 0.02–1. Speed of the baseline move. [estimate] slow: navdata-only dead reckoning is good over ~1 s."""
     keyframe_timeout_s: float = 3.0
@@ -236,12 +240,13 @@ class InitConfig:
                 "settle_speed_m_s": (0.005, 1.0),
                 "baseline_right_m": (-2.0, 2.0),
                 "baseline_speed_m_s": (0.02, 1.0),
+                "baseline_up_m": (-0.5, 0.5),
                 "keyframe_timeout_s": (0.2, 30.0),
             },
         )
         if self.settle_min_s > self.settle_max_s:
             raise ControlConfigError("InitConfig.settle_min_s must not exceed settle_max_s")
-        if abs(self.baseline_right_m) < 0.02:
+        if math.hypot(self.baseline_right_m, self.baseline_up_m) < 0.02:
             raise ControlConfigError("InitConfig.baseline_right_m must be at least 2 cm (a baseline to triangulate)")
 
 

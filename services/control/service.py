@@ -167,8 +167,10 @@ class ControlService:
         state = self._state.get()
         nav = self._nav.get()
         now = self.now_ns()
-        self._drain_ops(now)
         out = self.controller.tick(state, nav, now)
+        # Requests after the tick: they are judged on this tick's inputs (not the previous tick's navdata, which
+        # may still say TRANS_TAKEOFF a moment after the drone reports hovering); they act from the next tick on.
+        self._drain_ops(now)
         if out.command is not None:
             self._pub_cmd.put(out.command)
         if fresh and state is not None and out.command is not None and state.t_pub_ns > 0:

@@ -14,12 +14,21 @@ from typing import TextIO
 from schemas import ControlStatus, FusionState, LinkStatus, Navdata, OpsReply, OpsRequest, VisionPose
 
 REQUEST_VERBS = ("takeoff", "land", "emergency", "trim", "calibrate_magneto", "init", "keyframe", "hold", "goto",
-                 "push")  # fmt: skip
+                 "push", "camera")  # fmt: skip
 STATUS_WAIT_S = 1.5  # [s] how long `status` listens for the latest of each topic
 
 
-def build_request(verb: str, values: list[float], timeout_s: float) -> OpsRequest:
-    """The typed request for a verb and its numeric arguments; ValueError with a usage line if they do not fit."""
+def build_request(verb: str, words: list[str], timeout_s: float) -> OpsRequest:
+    """The typed request for a verb and its arguments (numbers; `camera` takes a word); ValueError with a usage line
+    if they do not fit."""
+    if verb == "camera":
+        if len(words) != 1 or words[0] not in ("normal", "covered", "frozen"):
+            raise ValueError("usage: dronestab ctl camera normal|covered|frozen   (simulator only)")
+        return OpsRequest(verb="camera", camera=words[0], timeout_s=timeout_s, requester="cli")  # type: ignore[arg-type]
+    try:
+        values = [float(v) for v in words]
+    except ValueError:
+        raise ValueError(f"arguments must be numbers, got {' '.join(words)}") from None
     if verb == "goto":
         if len(values) != 4:
             raise ValueError("usage: dronestab ctl goto X Y Z YAW   (metres in the world frame, yaw in degrees)")
@@ -35,7 +44,7 @@ def build_request(verb: str, values: list[float], timeout_s: float) -> OpsReques
     return OpsRequest(verb=verb, timeout_s=timeout_s, requester="cli")  # type: ignore[arg-type]
 
 
-def send(bus: object, verb: str, values: list[float], timeout_s: float, out: TextIO) -> int:
+def send(bus: object, verb: str, values: list[str], timeout_s: float, out: TextIO) -> int:
     from dronestab.bus import Bus
 
     assert isinstance(bus, Bus)

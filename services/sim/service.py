@@ -247,6 +247,7 @@ class Simulator:
             self._truth_pub = self.bus.publisher("sim/truth", SimTruth)
             self._pose_pub = self.bus.publisher("vision/pose", VisionPose)
             self.bus.serve_ops("push", self._op_push)
+            self.bus.serve_ops("camera", self._op_camera)
         if truth_thread:
             self._thread = threading.Thread(target=self._truth_loop, name="sim-truth", daemon=True)
             self._thread.start()
@@ -273,6 +274,19 @@ class Simulator:
             return OpsReply(verb="push", ok=False, message=f"push ({dx}, {dy}) m exceeds ±{PUSH_LIMIT_M} m")
         self.push(dx, dy)
         return OpsReply(verb="push", ok=True, message=f"pushed the drone by ({dx:+.2f}, {dy:+.2f}) m")
+
+    def set_camera(self, state: str) -> None:
+        """ "normal", "covered" (black frames: a hand over the lens) or "frozen" (the same frame repeated)."""
+        with self.endpoint.locked() as t:
+            self.model.advance(t)
+            self.model.camera_covered = state == "covered"
+            self.model.camera_frozen = state == "frozen"
+
+    def _op_camera(self, req: OpsRequest) -> OpsReply:
+        if req.camera is None:
+            return OpsReply(verb="camera", ok=False, message="camera: say normal, covered or frozen")
+        self.set_camera(req.camera)
+        return OpsReply(verb="camera", ok=True, message=f"camera {req.camera}")
 
     def _fire_events(self, t: float) -> None:
         while self.events and self.events[0].t_s <= t:

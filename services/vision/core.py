@@ -28,7 +28,7 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
-from dronestab.rotations import rotation_world_body
+from dronestab.rotations import rot_z, rotation_world_body
 from schemas.fusion_state import FusionState
 from schemas.keyframe import KeyframeCandidate
 from schemas.map_update import MapUpdate
@@ -114,6 +114,8 @@ class TrackerCore:
         self._fusion: FusionState | None = None
         self._frame: _Frame | None = None
         self._p1: FloatArray | None = None  # filter position at keyframe 1 [m]
+        self._yaw1 = 0.0  # filter yaw at keyframe 1 [rad]: the map's yaw 0
+        self._R1: FloatArray | None = None  # R_world_cam of keyframe 1
         self._next_kf_id = 0
         self._in_flight: tuple[int, float] | None = None  # (candidate id, monotonic time sent)
         self._last_pose: TrackResult | None = None
@@ -270,22 +272,27 @@ class TrackerCore:
             c = self._candidate(make_pose(R, np.zeros(3)), "init1")
             assert c is not None
             self._in_flight = None
+            self._R1 = R
             self._p1 = self._filter_position()
+            self._yaw1 = self._fusion.state.yaw if self._fusion is not None else 0.0
             self.state = "init1"
             self.init_result = None
             return KeyframeOutcome(True, "first keyframe taken: move the drone ~10 cm to the right, then request the "
                                          "second keyframe", c)  # fmt: skip
         if self.state == "init1":
-            R = self.gravity_rotation()
+            R1 = self._R1 if self._R1 is not None else self.gravity_rotation()
             p2 = self._filter_position()
             baseline = self.init_cfg.default_baseline_m
             how = "the configured baseline"
+            t = R1 @ np.array([baseline, 0.0, 0.0])  # camera x = right: the paper's sideways move
             if self._p1 is not None and p2 is not None:
-                d = float(np.linalg.norm(p2 - self._p1))
-                if d >= self.init_cfg.min_baseline_m:
-                    baseline, how = d, "the filter's displacement"
-            t = R @ np.array([baseline, 0.0, 0.0])  # camera x = right: the paper's sideways move
-            c = self._candidate(make_pose(R, t), "init2")
+                d = p2 - self._p1
+                if float(np.linalg.norm(d)) >= self.init_cfg.min_baseline_m:
+                    # The filter's displacement, turned from its world frame into the map's (yaw 0 at keyframe 1);
+                    # its z is the altimeter's, which the mapper uses to fix the scale when the move climbed.
+                    t = rot_z(-self._yaw1) @ d
+                    baseline, how = float(np.linalg.norm(d)), f"the filter's displacement, {d[2] * 100:+.1f} cm up"
+            c = self._candidate(make_pose(self.gravity_rotation(), t), "init2")
             assert c is not None
             self._in_flight = None
             self.state = "waiting_init"

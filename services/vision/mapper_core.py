@@ -3,7 +3,10 @@
 - `init1` candidate: the start of a (re)initialisation — the current map, if any, is thrown away (the reset counter
   goes up so the tracker and fusion know poses jump) and keyframe 1 is kept.
 - `init2` candidate: `Initialiser` builds the map from keyframes 1 and 2 with the baseline the candidate's pose
-  carries (|t| of its `T_map_cam`); the snapshot's `event` is "init", or "init_failed" with the reason (nothing is
+  carries (|t| of its `T_map_cam`: the filter's displacement in the map frame, or the configured 10 cm); when that
+  move climbed (the control's maneuver goes 10 cm right and 15 cm up), the scale comes from the altitude change
+  alone — the altimeter is precise, the navdata velocities behind the sideways part drift. The snapshot's `event`
+  is "init", or "init_failed" with the reason (nothing is
   kept, the next `init1` starts over). The map's keyframe ids are the tracker's candidate ids.
 - other candidates: `Mapper.add_keyframe` (re-find points, new points by epipolar search, local bundle adjustment).
 - `idle(should_abort)`: global bundle adjustment and culling while nothing waits.
@@ -37,6 +40,20 @@ class MapperStats:
     idle_runs: int = 0
     last_ms: float = 0.0
     last_message: str = ""
+
+
+ALTIMETER_MIN_CLIMB_M = 0.05  # [m] a climb between the init keyframes at least this large fixes the scale ...
+ALTIMETER_MIN_DIRECTION_Z = 0.3  # [-] ... when the baseline direction the map sees climbs at least this steeply
+
+
+def scale_map(m: Map, factor: float) -> None:
+    """Scale the map about its origin (keyframe 1's camera centre): keyframe positions and points."""
+    for kf in m.keyframes.values():
+        kf.T_world_cam = kf.T_world_cam.copy()
+        kf.T_world_cam[:3, 3] *= factor
+    for p in m.points.values():
+        p.p_world = p.p_world * factor
+    m.version += 1
 
 
 def relabel_keyframes(m: Map, mapping: dict[int, int]) -> None:
@@ -99,7 +116,8 @@ class MapperCore:
             if first is None or not self.initialiser.started:
                 self.stats.init_failures += 1
                 return self._update(c.t_sample_ns, "init_failed", "second keyframe without a first: start over")
-            baseline = float(np.linalg.norm(pose_matrix(c.T_map_cam)[:3, 3]))
+            delta = pose_matrix(c.T_map_cam)[:3, 3]  # the move between the keyframes, map frame [m]
+            baseline = float(np.linalg.norm(delta))
             res = self.initialiser.finish(image, self.camera, baseline, frame_number=c.frame_number,
                                           t_sample_ns=c.t_sample_ns)  # fmt: skip
             self.initialiser.reset()
@@ -110,6 +128,19 @@ class MapperCore:
                 return self._update(c.t_sample_ns, "init_failed", res.reason)
             m = res.map
             ids = sorted(m.keyframes)
+            how = "the baseline length"
+            u = m.keyframes[ids[1]].centre / max(float(np.linalg.norm(m.keyframes[ids[1]].centre)), 1e-12)
+            if (
+                abs(delta[2]) >= ALTIMETER_MIN_CLIMB_M
+                and abs(u[2]) >= ALTIMETER_MIN_DIRECTION_Z
+                and delta[2] * u[2] > 0
+            ):
+                # The altimeter's climb over the climb the map sees per metre of baseline: the scale from the
+                # precise sensor alone (tum_ardrone weighs z x3 for the same reason).
+                factor = (delta[2] / u[2]) / baseline
+                scale_map(m, factor)
+                how = f"the altimeter's {delta[2] * 100:+.1f} cm ({(factor - 1) * 100:+.0f} % vs the baseline length)"
+                baseline *= factor
             relabel_keyframes(m, {ids[0]: first.keyframe_id, ids[1]: c.keyframe_id})
             m.reset_counter = self._reset_counter
             m.scale_metric = True
@@ -117,8 +148,8 @@ class MapperCore:
             self.map = m
             self.mapper = Mapper(m, self.mapper_config)
             self.stats.inits += 1
-            msg = (f"{len(m.points)} points from {res.n_inliers} inliers, baseline {baseline * 100:.1f} cm, parallax "
-                   f"{res.median_parallax_deg:.1f} deg")  # fmt: skip
+            msg = (f"{len(m.points)} points from {res.n_inliers} inliers, baseline {baseline * 100:.1f} cm (scale from "
+                   f"{how}), parallax {res.median_parallax_deg:.1f} deg")  # fmt: skip
             self.stats.last_message = msg
             log.info("map initialised: %s", msg)
             return self._update(c.t_sample_ns, "init", msg)

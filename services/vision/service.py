@@ -79,7 +79,7 @@ class VisionService:
         self.skipped_frames = 0
         self.published = 0
         self._pose_pub = bus.publisher(topics.VISION_POSE, VisionPose)
-        self._kf_pub = bus.publisher(topics.VISION_KEYFRAME, KeyframeCandidate)
+        self._kf_pub = bus.publisher(topics.VISION_KEYFRAME, KeyframeCandidate, lossless=True)
         self._nav = bus.subscribe_latest(topics.LINK_NAVDATA, Navdata)
         self._fusion = bus.subscribe_latest(topics.FUSION_STATE, FusionState)
         bus.subscribe(topics.LINK_VIDEO, VideoFrame, self._on_unit)
@@ -259,7 +259,7 @@ class MapperService:
         self.stopped = threading.Event()
         self._stop = threading.Event()
         self._q: queue.Queue[KeyframeCandidate] = queue.Queue(200)
-        self._pub = bus.publisher(topics.VISION_MAP, MapUpdate)
+        self._pub = bus.publisher(topics.VISION_MAP, MapUpdate, lossless=True)
         bus.subscribe(topics.VISION_KEYFRAME, KeyframeCandidate, self._on_candidate)
         self._thread = threading.Thread(target=self._run, name="vision-mapper", daemon=True)
         self.published = 0

@@ -453,7 +453,7 @@ def test_init_manoeuvre_runs_on_navdata_and_reports_an_unanswered_keyframe() -> 
     assert out.status.mode == "idle" and "keyframe" in out.status.hovering_reason
 
 
-def test_init_manoeuvre_moves_the_baseline_to_the_right() -> None:
+def test_init_manoeuvre_moves_the_baseline_to_the_right_and_up() -> None:
     cfg = dataclasses.replace(ControlConfig(), init=InitConfig(settle_min_s=0.1))
     rig = Rig(cfg, FakePort(answer=True, message="kf"))
     yaw = math.pi / 2  # facing world +y: right is world +x
@@ -467,9 +467,9 @@ def test_init_manoeuvre_moves_the_baseline_to_the_right() -> None:
             targets.append(out.status.target)
     assert rig.ctrl.queue.current is not None and rig.ctrl.queue.current.mode == "init"
     goal = targets[-1]
-    assert (goal.x, goal.y) == pytest.approx((0.10, 0.0), abs=1e-9)
+    assert (goal.x, goal.y, goal.z) == pytest.approx((0.10, 0.0, here.z + 0.15), abs=1e-9)
     # Pretend the drone got there: the second keyframe ends the manoeuvre.
-    there = sv(x=0.10, yaw=yaw)
+    there = sv(x=0.10, z=here.z + 0.15, yaw=yaw)
     for _ in range(200):
         rig.tick(fstate(rig.now + DT_NS, there, vision=False))
         if ticket.done.done():  # type: ignore[union-attr]

@@ -119,7 +119,7 @@ def test_reset_forgets_the_integral() -> None:
         (lambda: SafetyConfig(max_state_age_s=0.0), "max_state_age"),
         (lambda: SafetyConfig(geofence_min_altitude_m=3.0), "min_altitude"),
         (lambda: GotoConfig(speed_m_s=0.0), "speed"),
-        (lambda: InitConfig(baseline_right_m=0.0), "baseline"),
+        (lambda: InitConfig(baseline_right_m=0.0, baseline_up_m=0.01), "baseline"),
         (lambda: InitConfig(settle_min_s=10.0, settle_max_s=5.0), "settle"),
         (lambda: LandConfig(attempts=0), "attempts"),
         (lambda: ControlConfig(rate_hz=1000.0), "rate_hz"),
