@@ -6,7 +6,8 @@ settle, hold (`ops/hold`, or the firmware's own hover in `onboard` mode), push t
 (`ops/push`), and measure the horizontal distance from the hold point against `sim/truth` for `duration_s`.
 Metrics per run: `error_after_m` (the paper's figure: the distance `duration_s` after the push), `rms_m` over
 that window, `max_excursion_m`, `settle_s` (time after the push until the error stays under `settle_band_m`), and
-the filter's own horizontal estimation error against truth (RMS, where fusion runs), and the command latency
+the filter's own horizontal estimation error against truth (RMS about its mean offset — the frame offset from
+the moment vision was first used — with the offset reported too), and the command latency
 where control runs: `latency_state_to_command_ms` (median, a fusion/state's publication to the publication of the
 control/command answering it: each command is paired with the newest state published before the command's
 t_sample_ns), `latency_command_to_send_ms` (the link's own median from a command's publication to its first PCMD
@@ -48,6 +49,7 @@ METRICS = (
     "max_excursion_m",
     "settle_s",
     "filter_rms_m",
+    "filter_offset_m",
     "latency_state_to_command_ms",
     "latency_command_to_send_ms",
     "latency_state_to_send_ms",
@@ -85,7 +87,8 @@ class RunResult:
     rms_m: float = math.nan
     max_excursion_m: float = math.nan
     settle_s: float = math.nan
-    filter_rms_m: float = math.nan
+    filter_rms_m: float = math.nan  # [m] horizontal, fusion − truth about its mean over the window
+    filter_offset_m: float = math.nan  # [m] that mean: the frame offset (≈ 0 with the oracle's world-frame map)
     latency_state_to_command_ms: float = math.nan
     latency_command_to_send_ms: float = math.nan
     latency_state_to_send_ms: float = math.nan
@@ -235,7 +238,13 @@ def _fly(opts: HoldOptions, mode: str, seed: int, bus: Bus) -> RunResult:
         if len(est):
             tx = np.interp(est[:, 0], t_truth, xy[:, 0])
             ty = np.interp(est[:, 0], t_truth, xy[:, 1])
-            res.filter_rms_m = float(np.sqrt(np.mean((est[:, 1] - tx) ** 2 + (est[:, 2] - ty) ** 2)))
+            # The filter's world frame is where its navdata-only estimate stood when vision was first used (the
+            # visual map is aligned to it then): a constant offset from truth is not an estimation error, its
+            # change is. The offset is reported on its own.
+            d = np.stack([est[:, 1] - tx, est[:, 2] - ty], axis=1)
+            off = d.mean(axis=0)
+            res.filter_offset_m = float(np.hypot(*off))
+            res.filter_rms_m = float(np.sqrt(np.mean(np.sum((d - off) ** 2, axis=1))))
     res.latency_state_to_command_ms = state_to_command_ms(states, commands)
     if ls is not None and ls.command_send_latency_ms is not None and mode != "onboard":
         res.latency_command_to_send_ms = ls.command_send_latency_ms
