@@ -14,7 +14,7 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 run: setup
-	$(BIN)/dronestab up --sim college-room --oracle-vision --mission hold-push \
+	$(BIN)/dronestab up --sim college-room --mission hold-push \
 		--record out/run/flight.rrd --mcap out/run/flight.mcap --run-dir out/run --duration 180
 
 lint: setup
