@@ -174,9 +174,12 @@ def _fly(opts: HoldOptions, mode: str, seed: int, bus: Bus) -> RunResult:
         return RunResult(mode, seed, False, f"takeoff: {up.message}")
     time.sleep(2.0)  # the firmware's climb settles
     if mode == "vision":  # the paper's map initialisation: keyframe, 10 cm to the right, keyframe (ops/init)
-        init = bus.request("init", OpsRequest(verb="init", timeout_s=40.0), timeout_s=41.0)
+        for _attempt in range(3):  # a refused initialisation is retried (the maneuver starts from where it is)
+            init = bus.request("init", OpsRequest(verb="init", timeout_s=40.0), timeout_s=41.0)
+            if init.ok:
+                break
         if not init.ok:
-            return RunResult(mode, seed, False, f"init: {init.message}")
+            return RunResult(mode, seed, False, f"init (3 attempts): {init.message}")
     if mode != "onboard":
         hold = bus.request("hold", OpsRequest(verb="hold", timeout_s=5.0), timeout_s=6.0)
         if not hold.ok:

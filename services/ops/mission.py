@@ -31,6 +31,7 @@ MISSIONS = ("hold-push", "hover")
 WAIT_SERVICES_S = 60.0  # [s] how long to wait for the needed services' liveliness
 CLIMB_S = 2.0  # [s] after the take-off reply, the firmware's climb settles
 SETTLE_S = 4.0  # [s] hold before the push
+INIT_ATTEMPTS = 3  # map initialisations tried before the mission gives up
 
 
 @dataclass
@@ -98,7 +99,14 @@ def run_mission(bus: Any, opts: MissionOptions, out: TextIO) -> MissionResult:
         flying = True
         time.sleep(CLIMB_S)
         if "vision" in alive:
-            request("init", 30.0)
+            for attempt in range(1, INIT_ATTEMPTS + 1):  # a refused initialisation is reported and retried
+                try:
+                    request("init", 40.0)
+                    break
+                except _Step:
+                    if attempt == INIT_ATTEMPTS:
+                        raise
+                    say(f"map initialisation failed: retrying ({attempt + 1}/{INIT_ATTEMPTS})")
         request("hold", 5.0)
         if opts.name == "hold-push":
             time.sleep(SETTLE_S)

@@ -33,7 +33,7 @@ def stack(tmp_path_factory):
     )  # fmt: skip
     bus = Bus.open(BusOptions(connect=(endpoint,)), "ardrone", "tester", wait_s=30.0)
     try:
-        for name in ("sim", "link", "fusion", "control", "recorder"):
+        for name in ("sim", "link", "vision", "mapper", "fusion", "control", "recorder"):
             assert bus.wait_alive(name, 40), name
         nav = bus.subscribe_latest("link/navdata", Navdata)
         wait_until(lambda: (m := nav.get()) is not None and m.ctrl_state_name == "LANDED", 30, "navdata")
@@ -54,7 +54,7 @@ def _pid(run_dir, name: str) -> int:
     return int(lines[-1].rsplit("pid ", 1)[1])
 
 
-@pytest.mark.parametrize("service", ["link", "fusion", "control", "recorder"])
+@pytest.mark.parametrize("service", ["link", "vision", "fusion", "control", "recorder"])
 def test_sigkill_restarts_within_2s_and_the_drone_keeps_hovering(stack, service) -> None:
     bus, nav, run_dir = stack
     gone, back = threading.Event(), threading.Event()
@@ -74,3 +74,27 @@ def test_sigkill_restarts_within_2s_and_the_drone_keeps_hovering(stack, service)
         sub.undeclare()
     m, _ = nav.wait_newer(nav.count, timeout=5)
     assert m is not None and m.flying and m.ctrl_state_name in ("HOVERING", "FLYING"), m
+    if service == "vision":  # the killed tracker's mapper exits with it; the new tracker's mapper is the only one
+        new_pid = _pid(run_dir, "vision")
+        wait_until(lambda: _mappers(run_dir) == [new_pid], 10, f"one mapper, child of the new tracker {new_pid}")
+
+
+def _mappers(run_dir) -> list[int]:
+    """Parent pids of the `dronestab vision mapper` processes of this run (found by the run's endpoint)."""
+    endpoint = next(a for a in _cmdline(_pid(run_dir, "vision")) if a.startswith("tcp/"))
+    out = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            args = _cmdline(int(d))
+            if "mapper" in args and "vision" in args and endpoint in args:
+                with open(f"/proc/{d}/stat") as f:
+                    out.append(int(f.read().rsplit(")", 1)[1].split()[1]))
+    return sorted(out)
+
+
+def _cmdline(pid: int) -> list[str]:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return [a.decode() for a in f.read().split(b"\0") if a]
+    except OSError:
+        return []
