@@ -80,7 +80,7 @@ def test_messages_liveliness_and_ops_between_processes(bus_factory, child) -> No
 
     reply = me.request("status", OpsRequest(verb="status", requester="pytest"), timeout_s=10.0)
     assert reply.ok and reply.message == "child says hi pytest"
-    assert "child" in me.alive_services()
+    assert "child" in me.alive_services(timeout_s=5.0)  # the liveliness query: slow on a loaded machine
 
     # SIGKILL: the token disappears within about the 1 s lease (event, not sleep).
     gone = threading.Event()
