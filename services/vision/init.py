@@ -317,7 +317,11 @@ class Initialiser:
                 "sideways) between the keyframes"
             )
             return res
-        _, R, t_unit, pose_mask = cv2.recoverPose(E, xy1, xy2, np.eye(3), mask=mask.copy())
+        # The overload with distanceThresh: the short one counts points beyond 50 baselines as behind the cameras,
+        # which throws away a big room's far walls (gymnasium: 10-20 m at an 18 cm baseline).
+        _, R, t_unit, pose_mask, _ = cv2.recoverPose(
+            E, xy1, xy2, np.eye(3), distanceThresh=float(cfg.max_depth_baselines), mask=mask.copy()
+        )
         inl = inl & (pose_mask.ravel() > 0)
         res.n_inliers = int(inl.sum())
         if res.n_inliers < cfg.min_inliers:
