@@ -291,6 +291,20 @@ def cmd_vision_mapper(args: argparse.Namespace) -> int:
         return run_mapper(bus, duration_s=args.duration, stop=stop, watch_parent=args.watch_parent)
 
 
+def cmd_vision_calibrate(args: argparse.Namespace) -> int:
+    from services.vision.calibrate import run
+
+    return run(
+        args.images,
+        args.board,
+        args.square_m,
+        args.out,
+        model=args.model,
+        show_residuals=args.show_residuals,
+        min_boards=args.min_boards,
+    )
+
+
 def cmd_fusion_identify(args: argparse.Namespace) -> int:
     from services.fusion.config import FusionConfig
     from services.fusion.identify import run
@@ -491,6 +505,19 @@ def build_parser() -> argparse.ArgumentParser:
     vmap.add_argument("--watch-parent", action="store_true", help="exit when the process that started it exits")
     _add_bus_args(vmap)
     vmap.set_defaults(func=cmd_vision_mapper)
+    vcal = vis_sub.add_parser(
+        "calibrate", help="chessboard camera calibration → EuRoC-style sensor.yaml (pinhole radtan, optionally FOV)"
+    )
+    vcal.add_argument("images", nargs="+", metavar="IMAGES", help="images of the chessboard (all of one size)")
+    vcal.add_argument("--board", required=True, metavar="COLSxROWS", help="inner corners, e.g. 9x6 for 10 x 7 squares")
+    vcal.add_argument("--square-m", type=float, required=True, metavar="M", help="[m] side of one square")
+    vcal.add_argument("--out", type=Path, required=True, metavar="FILE.yaml", help="calibration file to write")
+    vcal.add_argument(
+        "--model", choices=("radtan", "fov"), default="radtan", help="fov: also fit PTAM's ATAN/FOV model"
+    )
+    vcal.add_argument("--show-residuals", action="store_true", help="print residuals per image region, worst corners")
+    vcal.add_argument("--min-boards", type=int, default=4, metavar="N", help="fail with fewer boards found (default 4)")
+    vcal.set_defaults(func=cmd_vision_calibrate)
 
     ctl_p = sub.add_parser("ctl", help="operator requests: takeoff, land, emergency, trim, goto, status, ...")
     ctl_p.add_argument(

@@ -82,6 +82,25 @@ def build_keyframe(
     )
 
 
+def near_corners(uv: FloatArray, corners: FloatArray, radius_px: float) -> npt.NDArray[np.bool_]:
+    """Which of `uv` (N, 2) have one of `corners` (M, 2) within `radius_px` (a 1-px grid hash, no O(N·M))."""
+    if len(uv) == 0 or len(corners) == 0:
+        return np.zeros(len(uv), dtype=bool)
+    r = int(np.ceil(radius_px))
+    occupied: set[tuple[int, int]] = {(int(x), int(y)) for x, y in np.rint(corners).astype(np.int64)}
+    cells = np.rint(uv).astype(np.int64)
+    out = np.zeros(len(uv), dtype=bool)
+    for i, (cx, cy) in enumerate(cells):
+        for dx in range(-r, r + 1):
+            for dy in range(-r, r + 1):
+                if (int(cx) + dx, int(cy) + dy) in occupied:
+                    out[i] = True
+                    break
+            if out[i]:
+                break
+    return out
+
+
 def _rotation(R: npt.ArrayLike) -> FloatArray:
     M = np.asarray(R, dtype=np.float64).reshape(3, 3)
     if not np.all(np.isfinite(M)):
@@ -416,6 +435,15 @@ class Initialiser:
         m.scale_metric = True
         ba = global_bundle_adjust(m, config=self.bundle_config)
         res.ba = ba
+        if cfg.strong_corner_radius_px > 0:
+            # Every trail point shaped the geometry above; only those the tracker can find again stay in the map.
+            pts = list(m.points.values())
+            strong = near_corners(np.array([p.source_uv for p in pts]).reshape(-1, 2), k1.corners[0].uv,
+                                  cfg.strong_corner_radius_px)  # fmt: skip
+            if int(strong.sum()) >= cfg.min_points:
+                for p, ok in zip(pts, strong, strict=True):
+                    if not ok:
+                        m.remove_point(p.id)
         n = len(m.points)
         res.n_points = n
         if n < cfg.min_points:

@@ -63,6 +63,10 @@ class InitConfig:
     # between a small camera pan and the depth (scale) that only many well-spread points resolve. Measured on
     # college-room, 10 cm: ~350 corners (FAST 12) gave scale errors of 3-29 %, ~1500 (FAST 6) 0.3-1.3 %.
     track_fast_threshold: int = 6  # [grey levels] FAST threshold of keyframe 1's corners that start the trails
+    # [px] map points are kept only where keyframe 1 has a `fast_threshold` corner this close: the tracker searches
+    # FAST corners at that threshold, so a point made at a weak trail corner would never be found again (measured:
+    # ~70 of 350 searched points found, quality "poor" although the pose was right to 2 mm); 0 keeps every point.
+    strong_corner_radius_px: float = 1.5
     max_corners: int = 2000  # corners of keyframe 1 tracked into keyframe 2 (grid-spread best Shi-Tomasi)
     keyframe_corners_per_level: int = 1500  # FAST corners kept per pyramid level of a keyframe (for the mapper)
     lk_window_px: int = 21  # [px] Lucas-Kanade window side
@@ -86,6 +90,7 @@ class InitConfig:
         _in("n_levels", self.n_levels, 1, 6)
         _in("fast_threshold", self.fast_threshold, 1, 200, "grey levels")
         _in("track_fast_threshold", self.track_fast_threshold, 1, 200, "grey levels")
+        _in("strong_corner_radius_px", self.strong_corner_radius_px, 0.0, 10.0, "px")
         _in("max_corners", self.max_corners, 10, 20000)
         _in("keyframe_corners_per_level", self.keyframe_corners_per_level, 10, 20000)
         _in("lk_window_px", self.lk_window_px, 5, 101, "px")
