@@ -276,19 +276,42 @@ def cmd_vision(args: argparse.Namespace) -> int:
     from services.vision.service import SERVICE_NAME, mapper_argv_for, run_vision
 
     opts = _bus_options(args)
+    try:
+        camera = _vision_camera(args)
+    except (OSError, ValueError) as e:
+        print(f"dronestab vision: {e}", file=sys.stderr)
+        return 2
     mapper = None if args.no_mapper else mapper_argv_for(tuple(args.connect or ()), args.drone_id)
+    if mapper is not None and args.camera is not None:
+        mapper += ["--camera", str(args.camera), "--camera-model", args.camera_model]
     stop = _stop_event()
     with Bus.open(opts, args.drone_id, SERVICE_NAME) as bus:  # type: ignore[arg-type]
-        return run_vision(bus, duration_s=args.duration, stop=stop, mapper_argv=mapper)
+        return run_vision(bus, duration_s=args.duration, stop=stop, mapper_argv=mapper, camera=camera)
+
+
+def _vision_camera(args: argparse.Namespace) -> object:
+    """The front camera: the AR.Drone 2's FOV calibration, or a `dronestab vision calibrate` file."""
+    from services.vision.camera import FovCamera
+
+    if args.camera is None:
+        return FovCamera.ardrone2_front()
+    from services.vision.calibrate import load_calibration
+
+    return load_calibration(args.camera, fov=args.camera_model == "fov")
 
 
 def cmd_vision_mapper(args: argparse.Namespace) -> int:
     from dronestab.bus import Bus
     from services.vision.service import MAPPER_NAME, run_mapper
 
+    try:
+        camera = _vision_camera(args)
+    except (OSError, ValueError) as e:
+        print(f"dronestab vision mapper: {e}", file=sys.stderr)
+        return 2
     stop = _stop_event()
     with Bus.open(_bus_options(args), args.drone_id, MAPPER_NAME) as bus:  # type: ignore[arg-type]
-        return run_mapper(bus, duration_s=args.duration, stop=stop, watch_parent=args.watch_parent)
+        return run_mapper(bus, duration_s=args.duration, stop=stop, watch_parent=args.watch_parent, camera=camera)
 
 
 def cmd_vision_calibrate(args: argparse.Namespace) -> int:
@@ -497,12 +520,17 @@ def build_parser() -> argparse.ArgumentParser:
     vis = sub.add_parser("vision", help="the visual tracker (and the mapper process it starts): video → vision/pose")
     vis.add_argument("--duration", type=float, help="[s] stop after this long")
     vis.add_argument("--no-mapper", action="store_true", help="do not start the mapper process (run it yourself)")
+    for vp in (vis,):
+        vp.add_argument("--camera", type=Path, metavar="FILE.yaml", help="calibration (`vision calibrate`)")
+        vp.add_argument("--camera-model", choices=("fov", "radtan"), default="fov", help="which model of --camera")
     _add_bus_args(vis)
     vis.set_defaults(func=cmd_vision)
     vis_sub = vis.add_subparsers(dest="vision_command", metavar="SUBCOMMAND")
     vmap = vis_sub.add_parser("mapper", help="the mapper process: keyframes → map, bundle adjustment in GTSAM")
     vmap.add_argument("--duration", type=float, help="[s] stop after this long")
     vmap.add_argument("--watch-parent", action="store_true", help="exit when the process that started it exits")
+    vmap.add_argument("--camera", type=Path, metavar="FILE.yaml", help="calibration (`vision calibrate`)")
+    vmap.add_argument("--camera-model", choices=("fov", "radtan"), default="fov", help="which model of --camera")
     _add_bus_args(vmap)
     vmap.set_defaults(func=cmd_vision_mapper)
     vcal = vis_sub.add_parser(

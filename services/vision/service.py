@@ -44,6 +44,7 @@ from schemas.video import VideoFrame
 from schemas.vision_pose import VisionPose
 from services.vision.camera import FovCamera
 from services.vision.core import TrackerCore
+from services.vision.map import Camera
 
 log = logging.getLogger(__name__)
 
@@ -59,7 +60,7 @@ class VisionService:
     """The tracker process. `mapper_argv`: the mapper's command line (None: do not start one, e.g. in tests that
     run it themselves)."""
 
-    def __init__(self, bus: object, camera: FovCamera | None = None, mapper_argv: Sequence[str] | None = None):
+    def __init__(self, bus: object, camera: Camera | None = None, mapper_argv: Sequence[str] | None = None):
         from dronestab.bus import Bus
         from services.link.video_decode import H264Decoder
 
@@ -228,9 +229,9 @@ class VisionService:
 
 
 def run_vision(bus: object, duration_s: float | None = None, stop: threading.Event | None = None,
-               mapper_argv: Sequence[str] | None = None) -> int:  # fmt: skip
+               mapper_argv: Sequence[str] | None = None, camera: object | None = None) -> int:  # fmt: skip
     """Run the tracker (and its mapper child) until stopped; 0 on a clean stop."""
-    svc = VisionService(bus, mapper_argv=mapper_argv)
+    svc = VisionService(bus, camera=camera, mapper_argv=mapper_argv)  # type: ignore[arg-type]
     return run_until_stopped(svc, duration_s, stop)
 
 
@@ -247,7 +248,7 @@ class MapperService:
 
     IDLE_AFTER_S: Final = 0.5  # [s] quiet time before a global bundle adjustment
 
-    def __init__(self, bus: object, camera: FovCamera | None = None, watch_parent: bool = False):
+    def __init__(self, bus: object, camera: Camera | None = None, watch_parent: bool = False):
         from dronestab.bus import Bus
         from services.vision.mapper_core import MapperCore
 
@@ -314,9 +315,13 @@ class MapperService:
 
 
 def run_mapper(
-    bus: object, duration_s: float | None = None, stop: threading.Event | None = None, watch_parent: bool = False
+    bus: object,
+    duration_s: float | None = None,
+    stop: threading.Event | None = None,
+    watch_parent: bool = False,
+    camera: object | None = None,
 ) -> int:
     """Run the mapper until stopped (or, with `watch_parent`, until the process that started it is gone)."""
-    svc = MapperService(bus, watch_parent=watch_parent)
+    svc = MapperService(bus, camera=camera, watch_parent=watch_parent)  # type: ignore[arg-type]
     rc = run_until_stopped(svc, duration_s, stop)
     return 0 if svc._parent is not None and os.getppid() != svc._parent else rc
