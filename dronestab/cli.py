@@ -372,6 +372,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from services.fusion import bench as fusion_bench
 
         return int(fusion_bench.main(argv))
+    if args.what == "vision":
+        from dronestab.bench import vision as vision_bench
+
+        if args.frames is not None:
+            argv += ["--frames", str(args.frames)]
+        if args.peer is not None:
+            argv += ["--peer", args.peer]
+        return int(vision_bench.main(argv))
     raise SystemExit(f"unknown benchmark {args.what}")
 
 
@@ -623,9 +631,11 @@ def build_parser() -> argparse.ArgumentParser:
     exp.set_defaults(func=cmd_schemas_export)
 
     bench = sub.add_parser("bench", help="benchmarks (print a table, write JSON)")
-    bench.add_argument("what", choices=("link", "sim", "fusion"))
+    bench.add_argument("what", choices=("link", "sim", "fusion", "vision"))
     bench.add_argument("--quick", action="store_true", help="fewer repetitions")
     bench.add_argument("--json", type=Path, help="where to write the JSON results")
+    bench.add_argument("--frames", type=int, help="vision: length of the rendered sequence (default 360)")
+    bench.add_argument("--peer", choices=("orbslam3",), help="vision: also run a peer SLAM on the same frames")
     bench.set_defaults(func=cmd_bench)
 
     demo = sub.add_parser("demo", help="the main job: sim + link processes, scripted take-off, hover, landing")

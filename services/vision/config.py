@@ -2,7 +2,9 @@
 
 Defaults follow PTAM (Klein & Murray 2007) where it has a number (4 levels, ~50-60 coarse points at levels >= 2,
 10 Tukey iterations, quality 0.3 / 0.13 found fraction, keyframes 0.1 x mean scene depth apart, ~20 frames between
-keyframes) and were checked on the simulator's scenes otherwise.
+keyframes, coarse stage skipped below 0.006 of predicted motion per frame, fine radius 10 px without it, pose
+re-linearised at iterations 1, 5 and 10) and were checked on the simulator's scenes otherwise
+(`dronestab bench vision`).
 """
 
 from __future__ import annotations
@@ -26,13 +28,22 @@ class TrackerConfig:
     coarse_radius_px: float = 30.0  # [level-0 px] search radius around the prior's projection
     coarse_iterations: int = 6  # [iterations] Tukey IRLS on the coarse matches
     coarse_min_found: int = 8  # [points] fewer coarse matches: keep the prior for the fine stage
+    # PTAM's Tracker.CoarseMinVelocity: the coarse stage is skipped while the motion model's predicted motion per
+    # frame, sqrt((|translation| / scene depth)^2 + |rotation|^2), is below this and the model has a history (not
+    # after a lost frame or a relocalisation, nor on the first frame). 0 disables the skip.
+    coarse_min_motion_per_frame: float = 0.006  # [rad-equivalent per frame] PTAM 0.006 (~3 px at f = 500 px)
     # --- fine stage -------------------------------------------------------------------------------------------------
     fine_points: int = 350  # [points] at most this many searched (evenly thinned beyond; PTAM up to 1000)
     fine_radius_px: float = 6.0  # [level-0 px] after a coarse update
-    fine_radius_no_coarse_px: float = 14.0  # [level-0 px] when the coarse stage did not run / failed
+    fine_radius_no_coarse_px: float = 14.0  # [level-0 px] when the coarse stage failed / found too little
+    fine_radius_small_motion_px: float = 10.0  # [level-0 px] coarse stage skipped for small motion (PTAM: 10)
     fine_iterations: int = 10  # [iterations] Tukey IRLS (PTAM: 10)
-    pose_step_tol: float = 1e-6  # [m or rad] IRLS stops when the twist step's norm is below this
+    pose_step_tol: float = 1e-5  # [m or rad] IRLS stops when the twist step's norm is below this (10 um / 10 urad)
+    # [iterations, 1-based] IRLS iterations that re-project and re-linearise; the others update the residuals
+    # linearly (PTAM: 0, 4 and 9 of 10, 0-based). () or None-like: every iteration re-linearises.
+    pose_relinearise_at: tuple[int, ...] = (1, 5, 10)
     max_patch_score: float = 500.0  # [grey level^2 per px] largest accepted ZMSSD
+    subpix_iterations: int = 10  # [iterations] cap of the sub-pixel refinement per match (PTAM: 10)
     # --- quality ----------------------------------------------------------------------------------------------------
     good_found_fraction: float = 0.3  # [-] found / attempted above this: good (PTAM 0.3)
     lost_found_fraction: float = 0.13  # [-] below this: lost (PTAM 0.13)
@@ -68,12 +79,15 @@ class TrackerConfig:
         check("coarse_radius_px", 1.0, 400.0)
         check("coarse_iterations", 1, 50)
         check("coarse_min_found", 4, 500)
+        check("coarse_min_motion_per_frame", 0.0, 1.0)
         check("fine_points", 10, 10000)
         check("fine_radius_px", 1.0, 100.0)
         check("fine_radius_no_coarse_px", 1.0, 200.0)
+        check("fine_radius_small_motion_px", 1.0, 200.0)
         check("fine_iterations", 1, 50)
         check("pose_step_tol", 0.0, 1e-2)
         check("max_patch_score", 1.0, 65025.0)
+        check("subpix_iterations", 1, 50)
         check("good_found_fraction", 0.0, 1.0)
         check("lost_found_fraction", 0.0, self.good_found_fraction)
         check("min_inliers_tracking", 3, 1000)

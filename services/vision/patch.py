@@ -34,9 +34,15 @@ in a target view:
    If no FAST corner lies within the radius the point is not found (PTAM's behaviour: the corner is the evidence).
 
 Two paths with identical results: `find_point` (one point, plain loops, the reference) and `find_points` (batched
-numpy: all templates by one vectorised bilinear gather, all (point, candidate) ZMSSDs as array operations, the
-sub-pixel iterations vectorised over the points still iterating). `find_points_arrays` is the array-valued form the
-tracker uses (no per-point Python objects).
+numpy: candidates of every level by one pair of binary searches, templates only for points with a candidate by
+vectorised bilinear gathers, all (point, candidate) ZMSSDs against per-frame zero-mean corner patches as array
+operations, the sub-pixel iterations vectorised over the points still iterating). `find_points_arrays` is the
+array-valued form the tracker uses (no per-point Python objects); with a `PointCache` (the tracker's, one per map
+version) the warps start from cached plane hits and a point's template is reused while its search level is the same
+and its inverse warp moved by less than `TEMPLATE_REFRESH_LIMIT` per column (PTAM's rule with a tenth of its 0.07:
+at 0.07 the tracked pose lost ~15 % in median accuracy on the benchmark's hover, at 0.01 none), which changes
+results only within that tolerance. Numpy's cost here is mostly per call, not per element: the code is arranged to
+make few calls on whole arrays (all levels at once where the arithmetic allows).
 
 Conventions: level-0 pixels, pixel-centre convention (camera.py); level-L coordinates per features.py.
 """
@@ -76,9 +82,7 @@ _DX10, _DY10 = np.meshgrid(_OFFS10, _OFFS10)  # (10, 10): [i, j] -> (dx = j - 5,
 _OFFS8 = np.arange(-PATCH_HALF, PATCH_HALF, dtype=np.int64)
 _DX8, _DY8 = np.meshgrid(_OFFS8, _OFFS8)
 _DX8F, _DY8F = _DX8.ravel().astype(np.float64), _DY8.ravel().astype(np.float64)
-_DX8I, _DY8I = _DX8.ravel(), _DY8.ravel()
-_DX9, _DY9 = np.meshgrid(np.arange(-PATCH_HALF, PATCH_HALF + 1), np.arange(-PATCH_HALF, PATCH_HALF + 1))
-_DX9I, _DY9I = _DX9.ravel().astype(np.int64), _DY9.ravel().astype(np.int64)
+_W9 = PATCH_SIZE * (PATCH_SIZE + 1)  # 8 rows of 9 in the sub-pixel refinement's flat windows
 
 
 @dataclass
@@ -140,18 +144,9 @@ def warp_matrices(
     camera: Camera,
 ) -> FloatArray:
     """Vectorised `warp_matrix` for points from one source keyframe: (N, 2, 2), NaN where undefined."""
-    n = len(p_world)
-    h = np.array([[0.5, 0.0], [-0.5, 0.0], [0.0, 0.5], [0.0, -0.5]])
-    uv4 = (source_uv[:, None, :] + h[None, :, :]).reshape(-1, 2)
+    uv4 = (source_uv[:, None, :] + _HALF_PIXEL_STEPS[None, :, :]).reshape(-1, 2)
     X = _plane_hits(source_T_world_cam, source_camera, uv4, np.repeat(p_world, 4, 0), np.repeat(normal_world, 4, 0))
-    Xc = X @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
-    uv_t, valid = camera.project_valid(Xc)
-    uv_t[~valid] = np.nan
-    q = uv_t.reshape(n, 4, 2)
-    A = np.empty((n, 2, 2))
-    A[:, :, 0] = q[:, 0] - q[:, 1]
-    A[:, :, 1] = q[:, 2] - q[:, 3]
-    return A
+    return _warps_from_hits(X.reshape(-1, 4, 3), T_cam_world, camera)
 
 
 def warp_matrix(point: MapPoint, source: Keyframe, T_cam_world: FloatArray, camera: Camera) -> FloatArray:
@@ -343,12 +338,85 @@ def find_point(
 
 # --- the batched path -------------------------------------------------------------------------------------------------
 
+# PTAM's template refresh rule (PatchFinder::MakeTemplateCoarseCont): a cached template is reused while its search
+# level is unchanged and each column of the inverse warp (source px per target px) moved by less than this.
+TEMPLATE_REFRESH_LIMIT = 0.01
+_LEVEL_KEY = 1.0e5  # level stride of PreparedTarget.corner_key (above any row coordinate)
+_HALF_PIXEL_STEPS = np.array([[0.5, 0.0], [-0.5, 0.0], [0.0, 0.5], [0.0, -0.5]])
+
 
 def _sorted_corners(corners: Corners) -> tuple[FloatArray, FloatArray]:
     """Integer corner positions sorted by row: (x (M,), y (M,))."""
     uv = np.rint(np.asarray(corners.uv, dtype=np.float64).reshape(-1, 2))
     order = np.argsort(uv[:, 1], kind="stable")
     return uv[order, 0], uv[order, 1]
+
+
+def source_plane_hits(
+    p_world: FloatArray,
+    normal_world: FloatArray,
+    source_uv: FloatArray,
+    source_kf: IntArray,
+    sources: dict[int, Keyframe],
+) -> FloatArray:
+    """(N, 4, 3) world points where the pixels half a pixel right/left/down/up of each point's `source_uv` meet its
+    patch plane in its source keyframe: the pose-independent half of `warp_matrices` (NaN where a ray misses)."""
+    n = len(p_world)
+    out = np.full((n, 4, 3), np.nan)
+    for kid in np.unique(source_kf):
+        sel = np.flatnonzero(source_kf == kid)
+        kf = sources[int(kid)]
+        uv4 = (source_uv[sel, None, :] + _HALF_PIXEL_STEPS[None, :, :]).reshape(-1, 2)
+        X = _plane_hits(
+            kf.T_world_cam, kf.camera, uv4, np.repeat(p_world[sel], 4, 0), np.repeat(normal_world[sel], 4, 0)
+        )
+        out[sel] = X.reshape(-1, 4, 3)
+    return out
+
+
+def _warps_from_hits(hits: FloatArray, T_cam_world: FloatArray, camera: Camera) -> FloatArray:
+    """`warp_matrices` from `source_plane_hits` (N, 4, 3) -> (N, 2, 2), NaN where undefined."""
+    n = len(hits)
+    Xc = hits.reshape(-1, 3) @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+    uv_t, valid = camera.project_valid(Xc)
+    uv_t[~valid] = np.nan
+    q = uv_t.reshape(n, 4, 2)
+    A = np.empty((n, 2, 2))
+    A[:, :, 0] = q[:, 0] - q[:, 1]
+    A[:, :, 1] = q[:, 2] - q[:, 3]
+    return A
+
+
+@dataclass
+class PointCache:
+    """What a caller searching the same points frame after frame (the tracker) keeps between calls, one row per
+    point (the caller's `cache_rows` index it): the pose-independent plane hits of the warp, and the last template
+    sampled per point with the search level and inverse warp it was made for. A template is reused while
+    `TEMPLATE_REFRESH_LIMIT` allows (PTAM's rule), so in a hover almost no template is resampled, and the coarse
+    and fine stage share theirs. Valid for one set of points / keyframe images: rebuild it when the map changes."""
+
+    hits: FloatArray  # (P, 4, 3) `source_plane_hits`
+    level: IntArray  # (P,) search level of the cached template, -1: none
+    minv: FloatArray  # (P, 4) inverse warp (m00, m01, m10, m11) the template was sampled with
+    t10: FloatArray  # (P, 10, 10) bordered template
+    sampled: int = 0  # templates sampled / reused so far (statistics)
+    reused: int = 0
+
+
+def make_point_cache(
+    p_world: FloatArray,
+    normal_world: FloatArray,
+    source_uv: FloatArray,
+    source_kf: IntArray,
+    sources: dict[int, Keyframe],
+) -> PointCache:
+    n = len(p_world)
+    return PointCache(
+        hits=source_plane_hits(p_world, normal_world, source_uv, source_kf, sources),
+        level=np.full(n, -1, np.int64),
+        minv=np.zeros((n, 4)),
+        t10=np.zeros((n, PATCH_SIZE + 2, PATCH_SIZE + 2)),
+    )
 
 
 def find_points_arrays(
@@ -370,12 +438,22 @@ def find_points_arrays(
     ambiguity_ratio: float = AMBIGUITY_RATIO,
     allowed_levels: tuple[int, int] | None = None,
     prepared: PreparedTarget | None = None,
+    point_cache: PointCache | None = None,
+    cache_rows: IntArray | None = None,
+    subpix_iterations: int = SUBPIX_ITERATIONS,
 ) -> MatchArrays:
-    """Batched patch search on point arrays (N rows): the tracker's entry point; same results as `find_point`.
+    """Batched patch search on point arrays (N rows): the tracker's entry point; same results as `find_point`
+    (without `point_cache`; with it, templates within PTAM's refresh limit are reused, see `PointCache`).
 
     radius_px: level-0 radius, scalar or (N,). allowed_levels (lo, hi): only search points whose search level is in
     [lo, hi] (the tracker's coarse stage); others are returned not found with their level. prepared:
-    `prepare_target(target_pyramid, target_corners)` if the caller searches the same frame more than once."""
+    `prepare_target(target_pyramid, target_corners)` if the caller searches the same frame more than once.
+    point_cache + cache_rows (N,): the caller's `make_point_cache` over its points and each query's row in it.
+    subpix_iterations: the sub-pixel refinement's iteration cap (`SUBPIX_ITERATIONS` as `find_point`).
+
+    Order of work: warps and search levels for all points, then the candidate corners, then templates only for
+    points with at least one candidate, their ZMSSDs against per-frame zero-mean corner patches, the ratio test and
+    the sub-pixel refinement."""
     T = np.asarray(T_cam_world_target, dtype=np.float64)
     n = len(p_world)
     prep = prepare_target(target_pyramid, target_corners) if prepared is None else prepared
@@ -390,6 +468,8 @@ def find_points_arrays(
     )
     if n == 0:
         return out
+    if point_cache is not None and (cache_rows is None or len(cache_rows) != n):
+        raise ValueError("point_cache needs cache_rows, one per query point")
     if uv_pred is None:
         pc = p_world @ T[:3, :3].T + T[:3, 3]
         uvp, vis = camera_target.project_valid(pc)
@@ -398,14 +478,17 @@ def find_points_arrays(
         vis = np.asarray(np.isfinite(uvp).all(axis=1), dtype=bool)
     radius = np.broadcast_to(np.asarray(radius_px, dtype=np.float64), (n,))
 
-    # Warps, grouped by source keyframe.
-    A = np.full((n, 2, 2), np.nan)
-    for kid in np.unique(source_kf):
-        sel = np.flatnonzero(source_kf == kid)
-        kf = sources[int(kid)]
-        A[sel] = warp_matrices(
-            p_world[sel], normal_world[sel], source_uv[sel], kf.T_world_cam, kf.camera, T, camera_target
-        )
+    # Warps (from the cached plane hits, or grouped by source keyframe) and search levels.
+    if point_cache is not None and cache_rows is not None:
+        A = _warps_from_hits(point_cache.hits[cache_rows], T, camera_target)
+    else:
+        A = np.full((n, 2, 2), np.nan)
+        for kid in np.unique(source_kf):
+            sel = np.flatnonzero(source_kf == kid)
+            kf = sources[int(kid)]
+            A[sel] = warp_matrices(
+                p_world[sel], normal_world[sel], source_uv[sel], kf.T_world_cam, kf.camera, T, camera_target
+            )
     scale_s = np.power(2.0, source_level)
     AS = A * scale_s[:, None, None]
     det = AS[:, 0, 0] * AS[:, 1, 1] - AS[:, 0, 1] * AS[:, 1, 0]
@@ -418,84 +501,101 @@ def find_points_arrays(
     if len(idx) == 0:
         return out
 
-    # Templates: M = inv(A_S) * 2^L maps target level-L offsets to source level-S offsets.
-    a, b, c, d = AS[idx, 0, 0], AS[idx, 0, 1], AS[idx, 1, 0], AS[idx, 1, 1]
-    sc = np.power(2.0, lvl[idx]) / det[idx]
-    m00, m01, m10, m11 = d * sc, -b * sc, -c * sc, a * sc
-    csrc = (source_uv[idx] + 0.5) / scale_s[idx, None] - 0.5
-    sx = csrc[:, 0, None, None] + m00[:, None, None] * _DX10 + m01[:, None, None] * _DY10
-    sy = csrc[:, 1, None, None] + m10[:, None, None] * _DX10 + m11[:, None, None] * _DY10
-    t10 = np.empty((len(idx), PATCH_SIZE + 2, PATCH_SIZE + 2))
-    tm_ok = np.zeros(len(idx), bool)
-    key = source_kf[idx] * 16 + source_level[idx]
-    for k in np.unique(key):
-        g = np.flatnonzero(key == k)
-        kf = sources[int(k // 16)]
-        img_s = kf.pyramid[int(k % 16)]
-        inside = _inside(sx[g], sy[g], img_s.shape).all(axis=(1, 2))
-        gi = g[inside]
-        tm_ok[gi] = True
-        t10[gi] = _bilinear(img_s, sx[gi], sy[gi])
-    idx, t10 = idx[tm_ok], t10[tm_ok]
-    if len(idx) == 0:
+    # Candidate corners of every level at once (rows below index idx): the corners of all levels are sorted by
+    # (level, row) in one key, so one pair of binary searches bounds each point's row band.
+    levels_here = lvl[idx]
+    lscale = np.ldexp(1.0, levels_here)
+    centres = (uvp[idx] + 0.5) / lscale[:, None] - 0.5
+    r_l = radius[idx] / lscale
+    cx, cy = centres[:, 0], centres[:, 1]
+    key0 = levels_here * _LEVEL_KEY
+    lo = np.searchsorted(prep.corner_key, key0 + (cy - r_l), side="left")
+    hi = np.searchsorted(prep.corner_key, key0 + (cy + r_l), side="right")
+    cnt = hi - lo
+    total = int(cnt.sum())
+    if total == 0:
         return out
-    core, gx, gy = _template_gradients(t10)
+    pr = np.repeat(np.arange(len(idx)), cnt)  # candidate -> row below idx
+    ci = np.repeat(lo - (np.cumsum(cnt) - cnt), cnt) + np.arange(total)  # candidate -> corner (all levels)
+    dx = prep.corner_x[ci] - cx[pr]
+    dy = prep.corner_y[ci] - cy[pr]
+    keep = (dx * dx + dy * dy <= r_l[pr] ** 2) & prep.corner_ok[ci]
+    pr, ci = pr[keep], ci[keep]
+    has_cand = np.zeros(len(idx), bool)
+    has_cand[pr] = True
+
+    # Templates (only for points with a candidate): M = inv(A_S) * 2^L maps target level-L offsets to source
+    # level-S offsets.
+    tr = np.flatnonzero(has_cand)  # rows below idx needing a template
+    if len(tr) == 0:
+        return out
+    gi_t = idx[tr]
+    a, b, c, d = AS[gi_t, 0, 0], AS[gi_t, 0, 1], AS[gi_t, 1, 0], AS[gi_t, 1, 1]
+    sc = np.power(2.0, lvl[gi_t]) / det[gi_t]
+    minv = np.stack([d * sc, -b * sc, -c * sc, a * sc], axis=1)
+    t10 = np.empty((len(tr), PATCH_SIZE + 2, PATCH_SIZE + 2))
+    tm_ok = np.zeros(len(tr), bool)
+    fresh = np.ones(len(tr), bool)
+    if point_cache is not None and cache_rows is not None:
+        crow = cache_rows[gi_t]
+        dm = minv - point_cache.minv[crow]
+        lim2 = TEMPLATE_REFRESH_LIMIT * TEMPLATE_REFRESH_LIMIT
+        reuse = (point_cache.level[crow] == lvl[gi_t]) & (dm[:, 0] ** 2 + dm[:, 2] ** 2 < lim2)
+        reuse &= dm[:, 1] ** 2 + dm[:, 3] ** 2 < lim2
+        t10[reuse] = point_cache.t10[crow[reuse]]
+        tm_ok[reuse] = True
+        fresh = ~reuse
+        point_cache.reused += int(np.count_nonzero(reuse))
+    fi = np.flatnonzero(fresh)
+    if len(fi):
+        g_all = gi_t[fi]
+        csrc = (source_uv[g_all] + 0.5) / scale_s[g_all, None] - 0.5
+        mf = minv[fi]
+        sx = csrc[:, 0, None, None] + mf[:, 0, None, None] * _DX10 + mf[:, 1, None, None] * _DY10
+        sy = csrc[:, 1, None, None] + mf[:, 2, None, None] * _DX10 + mf[:, 3, None, None] * _DY10
+        key = source_kf[g_all] * 16 + source_level[g_all]
+        for k in np.unique(key).tolist():
+            g = np.flatnonzero(key == k)
+            img_s = sources[k // 16].pyramid[k % 16]
+            inside = _inside(sx[g], sy[g], img_s.shape).all(axis=(1, 2))
+            gg = g[inside]
+            tm_ok[fi[gg]] = True
+            t10[fi[gg]] = _bilinear(img_s, sx[gg], sy[gg])
+        if point_cache is not None and cache_rows is not None:
+            crow_f = cache_rows[gi_t[fi]]
+            okf = tm_ok[fi]
+            point_cache.level[crow_f] = np.where(okf, lvl[gi_t[fi]], -1)
+            point_cache.minv[crow_f] = minv[fi]
+            point_cache.t10[crow_f[okf]] = t10[fi[okf]]
+            point_cache.sampled += int(np.count_nonzero(okf))
+    tpos = np.full(len(idx), -1, np.int64)  # row below idx -> template row
+    tpos[tr[tm_ok]] = np.arange(int(np.count_nonzero(tm_ok)))
+    core, gx, gy = _template_gradients(t10[tm_ok])
     core_zm = core - core.mean(axis=1, keepdims=True)
 
-    # Candidates and ZMSSD per level.
-    levels_here = lvl[idx]
-    centres = (uvp[idx] + 0.5) / np.power(2.0, levels_here)[:, None] - 0.5
-    r_l = radius[idx] / np.power(2.0, levels_here)
+    # ZMSSD of every candidate, best and best distinct second per point.
+    tp = tpos[pr]
+    v = tp >= 0
+    if not v.all():
+        pr, ci, tp = pr[v], ci[v], tp[v]
     best = np.full(len(idx), np.inf)
     second = np.full(len(idx), np.inf)
     best_pos = np.zeros((len(idx), 2))
-    for L in np.unique(levels_here):
-        L = int(L)
-        rows = np.flatnonzero(levels_here == L)
-        xs, ys = prep.sorted_corners[L]
-        if len(xs) == 0:
-            continue
-        img = prep.pyramid[L]
-        h, w = img.shape
-        cy, cx, rr = centres[rows, 1], centres[rows, 0], r_l[rows]
-        lo = np.searchsorted(ys, cy - rr, side="left")
-        hi = np.searchsorted(ys, cy + rr, side="right")
-        cnt = hi - lo
-        total = int(cnt.sum())
-        if total == 0:
-            continue
-        pr = np.repeat(np.arange(len(rows)), cnt)
-        starts = np.repeat(np.cumsum(cnt) - cnt, cnt)
-        ci = np.repeat(lo, cnt) + (np.arange(total) - starts)
-        qx, qy = xs[ci], ys[ci]
-        keep = ((qx - cx[pr]) ** 2 + (qy - cy[pr]) ** 2 <= rr[pr] ** 2) & (
-            (qx >= PATCH_HALF) & (qy >= PATCH_HALF) & (qx <= w - PATCH_HALF) & (qy <= h - PATCH_HALF)
-        )
-        pr, qx, qy = pr[keep], qx[keep], qy[keep]
-        if len(pr) == 0:
-            continue
-        flat = img.reshape(-1)
-        lin = (qy.astype(np.int64) * w + qx.astype(np.int64))[:, None] + (_DY8I * w + _DX8I)[None, :]
-        patches = flat[lin].astype(np.float64)
-        patches -= patches.mean(axis=1, keepdims=True)
-        diff = patches - core_zm[rows[pr]]
+    if len(pr):
+        qx, qy = prep.corner_x[ci], prep.corner_y[ci]
+        diff = prep.corner_patches(ci) - core_zm[tp]
         scores = np.einsum("ij,ij->i", diff, diff)
         # Best per point: sort by (point, score).
         order = np.lexsort((scores, pr))
-        pr_s, sc_s = pr[order], scores[order]
-        first = np.r_[True, pr_s[1:] != pr_s[:-1]]
-        bi = order[first]
+        pr_s = pr[order]
+        bi = order[np.r_[True, pr_s[1:] != pr_s[:-1]]]
         bp = pr[bi]
-        best[rows[bp]] = scores[bi]
-        best_pos[rows[bp], 0] = qx[bi]
-        best_pos[rows[bp], 1] = qy[bi]
+        best[bp] = scores[bi]
+        best_pos[bp, 0] = qx[bi]
+        best_pos[bp, 1] = qy[bi]
         # Second: best among candidates at least MIN_SEPARATION from the best one.
-        bx, by = best_pos[rows[pr], 0], best_pos[rows[pr], 1]
-        far = (qx - bx) ** 2 + (qy - by) ** 2 >= MIN_SEPARATION_LEVEL_PX**2
-        sec = np.full(len(rows), np.inf)
-        np.minimum.at(sec, pr[far], scores[far])
-        second[rows] = sec
-        del sc_s
+        far = (qx - best_pos[pr, 0]) ** 2 + (qy - best_pos[pr, 1]) ** 2 >= MIN_SEPARATION_LEVEL_PX**2
+        np.minimum.at(second, pr[far], scores[far])
 
     accept = (best <= max_score * PATCH_PIXELS) & (best < ambiguity_ratio * second)
     rows_found = np.flatnonzero(accept)
@@ -506,8 +606,10 @@ def find_points_arrays(
     pos = best_pos[rows_found].copy()
     conv = np.zeros(len(rows_found), bool)
     if subpixel and len(rows_found):
-        r = rows_found
-        pos, conv = _subpix_batch(prep, levels_here[r], core[r], gx[r], gy[r], best_pos[r])
+        t = tpos[rows_found]
+        pos, conv = _subpix_batch(
+            prep, levels_here[rows_found], core[t], gx[t], gy[t], best_pos[rows_found], subpix_iterations
+        )
     lv = levels_here[rows_found]
     out.uv[gi] = (pos + 0.5) * np.power(2.0, lv)[:, None] - 0.5
     out.subpixel[gi] = conv
@@ -516,95 +618,165 @@ def find_points_arrays(
 
 @dataclass(frozen=True)
 class PreparedTarget:
-    """Per-frame data the batched search reuses across calls (coarse and fine stage): corners sorted by row per level
-    and all pyramid levels as one flat float32 array (level L starts at `offset[L]`, row stride `width[L]`)."""
+    """Per-frame data the batched search reuses across calls (coarse and fine stage): corners sorted by row per level;
+    all pyramid levels on one float32 canvas with a common row stride (level L's pixel (x, y) is canvas row
+    `row0[L] + y`, column x; `flat[offset[L] + y * stride + x]`) and sliding-window views of it (a window gather is
+    one block copy per point); the corners of every level in one array sorted by (level, row) (`corner_key` =
+    level * `_LEVEL_KEY` + y, with x, y, level and a patch-inside flag); and, made on first use, the zero-mean 8x8
+    patch at each corner searched (float64, so scores equal `find_point`'s)."""
 
     pyramid: Sequence[Image]
     corners: Sequence[Corners]
     sorted_corners: list[tuple[FloatArray, FloatArray]]
     flat: npt.NDArray[np.float32]
     offset: IntArray
+    row0: IntArray  # first canvas row of each level
     width: IntArray
     height: IntArray
+    stride: int
+    corner_key: FloatArray
+    corner_x: FloatArray
+    corner_y: FloatArray
+    corner_level: IntArray
+    corner_ok: BoolArray
+    _patches: FloatArray
+    _done: BoolArray
+    windows8: npt.NDArray[np.float32]  # sliding 8x8 windows of the canvas: [r, c] is the window at row r, column c
+    windows10x9: npt.NDArray[np.float32]  # sliding 10-row x 9-column windows (the sub-pixel refinement's)
+
+    def corner_patches(self, ci: IntArray) -> FloatArray:
+        """(len(ci), 64) zero-mean 8x8 patches at corners `ci` (indices into the combined corner arrays; each patch is
+        made once per frame, on first use, and shared by every later search of the frame)."""
+        need = np.unique(ci[~self._done[ci]])
+        if len(need):
+            r = self.row0[self.corner_level[need]] + self.corner_y[need].astype(np.int64) - PATCH_HALF
+            pn = self.windows8[r, self.corner_x[need].astype(np.int64) - PATCH_HALF].reshape(len(need), -1)
+            pn = pn.astype(np.float64)
+            pn -= pn.mean(axis=1, keepdims=True)
+            self._patches[need] = pn
+            self._done[need] = True
+        out: FloatArray = self._patches[ci]
+        return out
 
 
 def prepare_target(pyramid: Sequence[Image], corners: Sequence[Corners]) -> PreparedTarget:
     n = min(len(pyramid), len(corners))
-    sizes = [pyramid[i].size for i in range(n)]
-    offset = np.r_[0, np.cumsum(sizes)[:-1]].astype(np.int64)
-    flat = np.concatenate([pyramid[i].reshape(-1) for i in range(n)]).astype(np.float32)
+    stride = int(pyramid[0].shape[1]) if n else 0
+    heights = [int(pyramid[i].shape[0]) for i in range(n)]
+    rows0 = np.r_[0, np.cumsum(heights)[:-1]].astype(np.int64)
+    canvas = np.zeros((int(sum(heights)) + 2, stride), np.float32)  # +2 rows: windows may reach below the last
+    for i in range(n):
+        h, w = pyramid[i].shape
+        canvas[rows0[i] : rows0[i] + h, :w] = pyramid[i]
+    sc = [_sorted_corners(corners[i]) for i in range(n)]
+    cx = np.concatenate([x for x, _ in sc]) if n else np.zeros(0)
+    cy = np.concatenate([y for _, y in sc]) if n else np.zeros(0)
+    cl = np.concatenate([np.full(len(x), i, np.int64) for i, (x, _) in enumerate(sc)]) if n else np.zeros(0, np.int64)
+    widths = np.array([pyramid[i].shape[1] for i in range(n)], np.int64)
+    hs = np.array(heights, np.int64)
+    ok = (cx >= PATCH_HALF) & (cy >= PATCH_HALF) & (cx <= widths[cl] - PATCH_HALF) & (cy <= hs[cl] - PATCH_HALF)
     return PreparedTarget(
         pyramid=pyramid[:n],
         corners=corners[:n],
-        sorted_corners=[_sorted_corners(corners[i]) for i in range(n)],
-        flat=flat,
-        offset=offset,
-        width=np.array([pyramid[i].shape[1] for i in range(n)], np.int64),
-        height=np.array([pyramid[i].shape[0] for i in range(n)], np.int64),
+        sorted_corners=sc,
+        flat=canvas.reshape(-1),
+        offset=rows0 * stride,
+        row0=rows0,
+        width=widths,
+        height=hs,
+        stride=stride,
+        corner_key=cl * _LEVEL_KEY + cy,
+        corner_x=cx,
+        corner_y=cy,
+        corner_level=cl,
+        corner_ok=ok,
+        _patches=np.empty((len(cx), PATCH_PIXELS)),
+        _done=np.zeros(len(cx), bool),
+        windows8=np.lib.stride_tricks.sliding_window_view(canvas, (PATCH_SIZE, PATCH_SIZE)),
+        windows10x9=np.lib.stride_tricks.sliding_window_view(canvas, (PATCH_SIZE + 2, PATCH_SIZE + 1)),
     )
 
 
 def _subpix_batch(
-    prep: PreparedTarget, level: IntArray, core: FloatArray, gx: FloatArray, gy: FloatArray, p0: FloatArray
+    prep: PreparedTarget,
+    level: IntArray,
+    core: FloatArray,
+    gx: FloatArray,
+    gy: FloatArray,
+    p0: FloatArray,
+    iterations: int = SUBPIX_ITERATIONS,
 ) -> tuple[FloatArray, BoolArray]:
     """Vectorised `_subpix_single` over K points of any levels: templates (K, 64) and gradients, start positions
     (K, 2) in level px. All 64 samples of a patch share one set of bilinear weights, so only the K positions are
-    floored; the samples are gathered from the flat pyramid with per-point base offsets and row strides."""
+    floored. Each iteration takes a window per point from the canvas' sliding-window view (one block copy per point,
+    every level alike) as flat rows 9 wide, interpolates it with column-shifted 2-D views (horizontal, then
+    vertical lerp) and works on 8 rows x 9 columns per patch whose 9th column is ignored (the template and the step
+    matrix are zero there). The 3x3 Gauss-Newton matrices are inverted in closed form."""
     k = len(p0)
-    H = np.empty((k, 3, 3))
-    H[:, 0, 0] = np.einsum("ij,ij->i", gx, gx)
-    H[:, 0, 1] = H[:, 1, 0] = np.einsum("ij,ij->i", gx, gy)
-    H[:, 1, 1] = np.einsum("ij,ij->i", gy, gy)
-    H[:, 0, 2] = H[:, 2, 0] = gx.sum(axis=1)
-    H[:, 1, 2] = H[:, 2, 1] = gy.sum(axis=1)
-    H[:, 2, 2] = PATCH_PIXELS
-    good = np.abs(np.linalg.det(H)) >= 1e-9
-    Hinv = np.zeros_like(H)
-    Hinv[good] = np.linalg.inv(H[good])
-    # Step = H^-1 J^T r; G = H^-1 J^T (K, 3, 64) is fixed (inverse compositional).
-    G = np.einsum("kij,kjp->kip", Hinv, np.stack([gx, gy, np.ones_like(gx)], axis=1)).astype(np.float32)
-    core32 = core.astype(np.float32)
-    w = prep.width[level]
-    h = prep.height[level]
-    base0 = prep.offset[level]
-    offs = _DY9I[None, :] * w[:, None] + _DX9I[None, :]  # (K, 81): a 9x9 window per point
+    # H = J^T J for J = [dT/dx, dT/dy, 1] = [[ha, hb, hc], [hb, hd, he], [hc, he, hf]], inverted in closed form
+    # (adjugate / det: ~20 operations on (K,) arrays instead of a batched LAPACK call).
+    ha = np.einsum("ij,ij->i", gx, gx)
+    hb = np.einsum("ij,ij->i", gx, gy)
+    hd = np.einsum("ij,ij->i", gy, gy)
+    hc = gx.sum(axis=1)
+    he = gy.sum(axis=1)
+    hf = float(PATCH_PIXELS)
+    a00, a01, a02 = hd * hf - he * he, hc * he - hb * hf, hb * he - hc * hd
+    a11, a12, a22 = ha * hf - hc * hc, hb * hc - ha * he, ha * hd - hb * hb
+    det = ha * a00 + hb * a01 + hc * a02
+    good = np.abs(det) >= 1e-9
+    inv_det = np.where(good, 1.0 / np.where(good, det, 1.0), 0.0)
+    # Step = H^-1 J^T r; G = H^-1 J^T (K, 3, 64) is fixed (inverse compositional); row i of G is
+    # Hinv[i, 0] gx + Hinv[i, 1] gy + Hinv[i, 2]. Laid out 8 x 9 (zero 9th column).
+    g4 = np.zeros((k, 3, PATCH_SIZE, PATCH_SIZE + 1), np.float32)
+    gx3 = gx.reshape(k, PATCH_SIZE, PATCH_SIZE)
+    gy3 = gy.reshape(k, PATCH_SIZE, PATCH_SIZE)
+    for i, (m0, m1, m2) in enumerate(((a00, a01, a02), (a01, a11, a12), (a02, a12, a22))):
+        s0, s1, s2 = m0 * inv_det, m1 * inv_det, m2 * inv_det
+        g4[:, i, :, :PATCH_SIZE] = s0[:, None, None] * gx3 + s1[:, None, None] * gy3 + s2[:, None, None]
+    G9 = g4.reshape(k, 3, _W9)
+    c3 = np.zeros((k, PATCH_SIZE, PATCH_SIZE + 1), np.float32)
+    c3[:, :, :PATCH_SIZE] = core.reshape(k, PATCH_SIZE, PATCH_SIZE)
+    core9 = c3.reshape(k, _W9)
+    row0 = prep.row0[level] - PATCH_HALF  # canvas row of each window's top-left corner is row0 + y0
+    windows = prep.windows10x9
+    n_win = (PATCH_SIZE + 2) * (PATCH_SIZE + 1)
     # A position's 8x8 bilinear footprint stays inside when x - 4 >= 0 and x + 3 < w - 1 (so x0 + 1 exists).
-    hi_x = (w - PATCH_HALF - 1).astype(np.float64)
-    hi_y = (h - PATCH_HALF - 1).astype(np.float64)
-    flat = prep.flat
+    hi_x = (prep.width[level] - PATCH_HALF - 1).astype(np.float64)
+    hi_y = (prep.height[level] - PATCH_HALF - 1).astype(np.float64)
     p = p0.astype(np.float64).copy()
     c = np.zeros(k)
     conv = np.zeros(k, bool)
-    active = good.copy()
-    for it in range(SUBPIX_ITERATIONS):
-        a = np.flatnonzero(active)
+    a = np.flatnonzero(good)
+    tol2 = SUBPIX_STEP_TOL_LEVEL_PX * SUBPIX_STEP_TOL_LEVEL_PX
+    shift2 = SUBPIX_MAX_SHIFT_LEVEL_PX * SUBPIX_MAX_SHIFT_LEVEL_PX
+    for it in range(iterations):
         if len(a) == 0:
             break
         x, y = p[a, 0], p[a, 1]
         ins = (x >= PATCH_HALF) & (x < hi_x[a]) & (y >= PATCH_HALF) & (y < hi_y[a])
         if not ins.all():
-            active[a[~ins]] = False
             a, x, y = a[ins], x[ins], y[ins]
         x0 = np.floor(x)
         y0 = np.floor(y)
-        fx = (x - x0).astype(np.float32)[:, None, None]
-        fy = (y - y0).astype(np.float32)[:, None, None]
-        win = flat[(base0[a] + y0.astype(np.int64) * w[a] + x0.astype(np.int64))[:, None] + offs[a]]
-        win = win.reshape(-1, PATCH_SIZE + 1, PATCH_SIZE + 1)
-        top = win[:, :-1, :-1] + fx * (win[:, :-1, 1:] - win[:, :-1, :-1])
-        bot = win[:, 1:, :-1] + fx * (win[:, 1:, 1:] - win[:, 1:, :-1])
-        r = (top + fy * (bot - top)).reshape(-1, PATCH_PIXELS) - core32[a]
+        fx = (x - x0).astype(np.float32)[:, None]
+        fy = (y - y0).astype(np.float32)[:, None]
+        # The 9x9 window around (x0, y0) as 81 flat entries (9 per row) plus one unused, from a 10x9 sliding window.
+        win = windows[row0[a] + y0.astype(np.int64), x0.astype(np.int64) - PATCH_HALF].reshape(-1, n_win)
+        hor = win[:, :81] + fx * (win[:, 1:82] - win[:, :81])  # (K, 81): entry 9 i + j lerps columns j, j + 1
+        top = hor[:, :_W9]
+        r = top + fy * (hor[:, PATCH_SIZE + 1 :] - top) - core9[a]  # (K, 72): rows i, i + 1; column 8 unused
         if it == 0:
-            c[a] = r.mean(axis=1)
+            c[a] = (r.sum(axis=1) - r[:, PATCH_SIZE :: PATCH_SIZE + 1].sum(axis=1)) / PATCH_PIXELS
         r -= c[a, None].astype(np.float32)
-        step = np.einsum("kip,kp->ki", G[a], r)
+        step = np.einsum("kip,kp->ki", G9[a], r)
         p[a] -= step[:, :2]
         c[a] += step[:, 2]
-        moved = np.hypot(p[a, 0] - p0[a, 0], p[a, 1] - p0[a, 1]) > SUBPIX_MAX_SHIFT_LEVEL_PX
-        active[a[moved]] = False
-        done = ~moved & (np.hypot(step[:, 0], step[:, 1]) < SUBPIX_STEP_TOL_LEVEL_PX)
+        dxp, dyp = p[a, 0] - p0[a, 0], p[a, 1] - p0[a, 1]
+        moved = dxp * dxp + dyp * dyp > shift2
+        done = ~moved & (step[:, 0] * step[:, 0] + step[:, 1] * step[:, 1] < tol2)
         conv[a[done]] = True
-        active[a[done]] = False
+        a = a[~(moved | done)]
     p[~conv] = p0[~conv]
     return p, conv
 

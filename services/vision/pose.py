@@ -13,7 +13,11 @@ solved by iteratively re-weighted Gauss-Newton (IRLS) on the left-multiplied twi
   re-estimated in the first `SIGMA_UPDATE_ITERATIONS` iterations, then held so that IRLS converges.
 - Tukey biweight (Hampel et al.): w_j = (1 - (r_j / (c sigma_T))^2)^2 for r_j < c sigma_T, else 0, c = 4.685
   (95 % efficiency at the Gaussian). Outliers beyond c sigma_T get zero weight; `inliers` is w > 0 at the end.
-- Jacobians analytic: d(uv)/d(p_cam) from `camera.project_jacobian` times d(p_cam)/d(xi) = [I, -hat(p_cam)].
+- Jacobians analytic: d(uv)/d(p_cam) from `camera.project_jacobian` times d(p_cam)/d(xi) = [I, -hat(p_cam)]
+  (for the FOV camera one fused column-wise evaluation of projection, lens Jacobian and chain rule, `_linearise`).
+- Optionally (`relinearise_at`, the tracker's choice) only some iterations re-project and re-linearise, the others
+  move the residuals linearly with the last step (PTAM's tracker: its ten iterations serve the M-estimator's
+  weights, not the linearisation). The final residuals, weights and covariance are always exact.
 - Covariance of xi: sigma^2 H^-1 with the final Hessian H = sum_j w_j J_j^T J_j / sigma_j^2 and sigma the robust
   scale of the final inliers alone. With sigma_T of all points (inflated by the outliers: ~1.25x at 30 % outliers)
   the covariance overstates the Monte-Carlo one by ~1.6x; the fixed-weight sandwich H^-1 (sum w^2 J^T J) H^-1
@@ -27,11 +31,13 @@ solved by iteratively re-weighted Gauss-Newton (IRLS) on the left-multiplied twi
 from __future__ import annotations
 
 import math
+from collections.abc import Collection
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 
+from services.vision.camera import FovCamera
 from services.vision.map import Camera
 from services.vision.se3 import exp_se3
 
@@ -109,6 +115,67 @@ def _residuals(
     return pc, Jp, e, en, r
 
 
+def _linearise(
+    T: FloatArray, p_world: FloatArray, uv: FloatArray, camera: Camera, inv_s: FloatArray, rotation_only: bool
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """(e [px] (N, 2), normalised e (N, 2), r = |normalised e| (N,), d(normalised e)/d(xi) (N, 2, 6 or 3)) at pose T.
+
+    The FOV camera (the AR.Drone's) takes a fused path: projection, lens Jacobian and the chain rule as column
+    arithmetic on (N,) arrays (about 4x fewer numpy calls than `_residuals` + `_jacobian`, the same numbers to
+    rounding); other lens models go through `camera.project_jacobian`. Rows of points behind the camera are NaN."""
+    if not isinstance(camera, FovCamera):
+        pc, Jp, e, en, r = _residuals(T, p_world, uv, camera, inv_s)
+        return e, en, r, _jacobian(Jp, pc, inv_s, rotation_only)
+    pc = p_world @ T[:3, :3].T + T[:3, 3]
+    X, Y, Z = pc[:, 0], pc[:, 1], pc[:, 2]
+    in_front = Z > 0.0
+    iz = 1.0 / np.where(in_front, Z, 1.0)
+    x, y = X * iz, Y * iz
+    r2 = x * x + y * y
+    if camera.omega == 0.0:
+        g = np.ones_like(r2)
+        h = np.zeros_like(r2)
+    else:
+        k, om = 2.0 * math.tan(camera.omega / 2.0), camera.omega
+        ru = np.sqrt(r2)
+        small = ru < 1e-3
+        safe = np.where(small, 1.0, ru)
+        g = np.arctan(safe * k) / (om * safe)
+        h = (k / (om * (1.0 + (k * safe) ** 2)) - g) / (safe * safe)
+        if small.any():
+            s2 = (k * ru[small]) ** 2
+            g[small] = (k / om) * (1.0 - s2 / 3.0 + s2 * s2 / 5.0)
+            h[small] = (k / om) * k * k * (-2.0 / 3.0 + 0.8 * s2 - (6.0 / 7.0) * s2 * s2)
+    e = np.empty((len(pc), 2))
+    e[:, 0] = uv[:, 0] - (camera.cx + camera.fx * g * x)
+    e[:, 1] = uv[:, 1] - (camera.cy + camera.fy * g * y)
+    e[~in_front] = np.nan
+    en = e * inv_s[:, None]
+    r = np.hypot(en[:, 0], en[:, 1])
+    # d(u, v)/d(X, Y, Z) = diag(f) (g I + h x x^T) [[1, 0, -x], [0, 1, -y]] / Z, then / sigma.
+    hxy = h * x * y
+    fu = camera.fx * iz * inv_s
+    fv = camera.fy * iz * inv_s
+    u0, u1 = fu * (g + h * x * x), fu * hxy
+    v0, v1 = fv * hxy, fv * (g + h * y * y)
+    u2 = -(u0 * x + u1 * y)
+    v2 = -(v0 * x + v1 * y)
+    dof = 3 if rotation_only else 6
+    J = np.empty((len(pc), 2, dof))
+    o = 0 if rotation_only else 3
+    if not rotation_only:
+        J[:, 0, 0], J[:, 0, 1], J[:, 0, 2] = -u0, -u1, -u2
+        J[:, 1, 0], J[:, 1, 1], J[:, 1, 2] = -v0, -v1, -v2
+    # Rows a^T hat(p) = (a x p)^T.
+    J[:, 0, o] = u1 * Z - u2 * Y
+    J[:, 0, o + 1] = u2 * X - u0 * Z
+    J[:, 0, o + 2] = u0 * Y - u1 * X
+    J[:, 1, o] = v1 * Z - v2 * Y
+    J[:, 1, o + 1] = v2 * X - v0 * Z
+    J[:, 1, o + 2] = v0 * Y - v1 * X
+    return e, en, r, J
+
+
 def _normal_equations(J: FloatArray, en: FloatArray, w: FloatArray) -> tuple[FloatArray, FloatArray]:
     """H = sum w J^T J, g = sum w J^T e by one BLAS product on the sqrt(w)-scaled stacked rows."""
     ok = w > 0
@@ -133,6 +200,7 @@ def _solve(
     tol: float,
     tukey_c: float,
     fixed_sigma: float | None,
+    relinearise_at: Collection[int] | None = None,
 ) -> PoseResult:
     T = np.asarray(T_cam_world, dtype=np.float64).copy()
     n = len(p_world)
@@ -140,8 +208,18 @@ def _solve(
     converged = False
     it = 0
     sig = math.inf
+    relinearise = True
+    step: FloatArray = np.zeros(3 if rotation_only else 6)
+    en = r = J = np.zeros(0)
     for it in range(1, iterations + 1):
-        pc, Jp, _, en, r = _residuals(T, p_world, uv, camera, inv_s)
+        linear = not relinearise and relinearise_at is not None and it not in relinearise_at
+        if linear:
+            # PTAM: between re-linearisations the residuals follow the last step linearly (Jacobian held).
+            en = en + np.einsum("nij,j->ni", J, step)
+            r = np.hypot(en[:, 0], en[:, 1])
+        else:
+            _, en, r, J = _linearise(T, p_world, uv, camera, inv_s, rotation_only)
+        relinearise = False
         if fixed_sigma is not None:
             sig = fixed_sigma
         elif it <= SIGMA_UPDATE_ITERATIONS or not math.isfinite(sig):
@@ -151,18 +229,21 @@ def _solve(
         w = tukey_weights(r, sig, tukey_c)
         if not np.any(w > 0):
             break
-        H, g = _normal_equations(_jacobian(Jp, pc, inv_s, rotation_only), en, w)
+        H, g = _normal_equations(J, en, w)
         try:
-            step = -np.linalg.solve(H, g)
+            step = np.asarray(-np.linalg.solve(H, g), dtype=np.float64)
         except np.linalg.LinAlgError:
             break
         xi = np.r_[np.zeros(3), step] if rotation_only else step
         T = exp_se3(xi) @ T
         if float(np.linalg.norm(step)) < tol:
+            if linear:  # confirm on an exact linearisation before stopping
+                relinearise = True
+                continue
             converged = True
             break
     # Final residuals, weights and Hessian at the returned pose.
-    pc, Jp, e, en, r = _residuals(T, p_world, uv, camera, inv_s)
+    e, en, r, J = _linearise(T, p_world, uv, camera, inv_s, False)
     sig = fixed_sigma if fixed_sigma is not None else robust_sigma(r, min_sigma)
     w = tukey_weights(r, sig, tukey_c) if math.isfinite(sig) else np.zeros(n)
     ok = w > 0
@@ -171,7 +252,7 @@ def _solve(
     if np.count_nonzero(ok) >= 3:
         # Residual scale of the inliers alone (the median over all points is inflated by the outliers).
         sig_in = sig if fixed_sigma is not None else robust_sigma(r[ok], min_sigma)
-        H, _ = _normal_equations(_jacobian(Jp, pc, inv_s, False), en, w)
+        H, _ = _normal_equations(J, en, w)
         sl = slice(3, 6) if rotation_only else slice(0, 6)
         Hb = H[sl, sl]
         if np.linalg.cond(Hb) < 1e12:
@@ -215,15 +296,20 @@ def estimate_pose(
     tol: float = 1e-10,
     tukey_c: float = TUKEY_C,
     fixed_sigma: float | None = None,
+    relinearise_at: Collection[int] | None = None,
 ) -> PoseResult:
     """Robust 6-DoF pose from world points (N, 3) and their measured pixels (N, 2), starting at T_cam_world.
 
     sigma_px: per-measurement sigma [px] (e.g. `level_sigma_px(levels)`), default 1. fixed_sigma: use this robust
-    scale instead of estimating it each iteration (in units of sigma_j)."""
+    scale instead of estimating it each iteration (in units of sigma_j). relinearise_at: 1-based iterations that
+    re-project and re-linearise (None: every one); the others update the residuals linearly from the last step with
+    the Jacobian held, as PTAM's tracker does (it re-linearises at its iterations 0, 4 and 9: the many iterations are
+    for the M-estimator's weights, not for linearisation). A step below `tol` on a linear iteration is confirmed by
+    a re-linearised one; the returned residuals, weights and covariance are always exact at the returned pose."""
     P, U, s = _prepare(p_world, uv, sigma_px)
     return _solve(
         np.asarray(T_cam_world, dtype=np.float64), P, U, camera, s, iterations, False, min_sigma, tol, tukey_c,
-        fixed_sigma,
+        fixed_sigma, relinearise_at,
     )  # fmt: skip
 
 

@@ -10,9 +10,18 @@ Per frame (`Tracker.track`):
 3. Projection of every good map point (vectorised; arrays cached per map version): in front, inside the image with a
    margin, viewing angle between the patch normal and the ray to the camera below `max_view_angle_deg`.
 4. Coarse stage: up to `coarse_points` points whose search level is >= `coarse_min_level`, wide radius, then a
-   Tukey pose update (`coarse_iterations`). Skipped (prior kept) with fewer than `coarse_min_found` matches.
-5. Fine stage: up to `fine_points` points re-projected with the coarse pose, small radius, then the final Tukey
-   update (`fine_iterations`) with per-point sigma 2^level px. Only sub-pixel-converged matches are used (PTAM).
+   Tukey pose update (`coarse_iterations`). Skipped (prior kept) with fewer than `coarse_min_found` matches. Not run
+   at all while the motion model predicts less than `coarse_min_motion_per_frame` of motion (PTAM's
+   CoarseMinVelocity: sqrt((|translation| / scene depth)^2 + |rotation|^2) per frame, the scene depth being the
+   last frame's median inlier depth); it always runs without a motion history (first frame, after a lost frame, from
+   a relocaliser prior) and with a fusion prior that disagrees with the motion model by more than that.
+5. Fine stage: up to `fine_points` points re-projected with the coarse pose, small radius (`fine_radius_px` after a
+   coarse update, `fine_radius_small_motion_px` when it was skipped for small motion, `fine_radius_no_coarse_px`
+   when it failed), then the final Tukey update (`fine_iterations`, re-linearised at `pose_relinearise_at` as PTAM
+   does) with per-point sigma 2^level px. Only sub-pixel-converged matches are used (PTAM).
+   Both stages search through one `patch.PointCache` per map version: the warps' pose-independent plane hits are
+   computed once per map change, and each point's template is reused across stages and frames while its warp stays
+   within `patch.TEMPLATE_REFRESH_LIMIT` (PTAM keeps templates the same way).
 6. Quality from the fine stage's found fraction (found / attempted): good above `good_found_fraction` with at least
    `min_inliers_good` pose inliers; lost below `lost_found_fraction` or under `min_inliers_tracking` inliers; poor
    between. Map points' n_found / n_attempted are updated (fine stage).
@@ -43,7 +52,7 @@ import numpy.typing as npt
 from services.vision.config import TrackerConfig
 from services.vision.features import Corners, build_pyramid, detect_fast
 from services.vision.map import Camera, Keyframe, Map
-from services.vision.patch import MatchArrays, find_points_arrays, prepare_target
+from services.vision.patch import MatchArrays, PointCache, find_points_arrays, make_point_cache, prepare_target
 from services.vision.pose import PoseResult, estimate_pose, level_sigma_px
 from services.vision.relocaliser import Relocaliser, make_thumbnail
 from services.vision.se3 import exp_se3, inverse, log_se3
@@ -82,6 +91,7 @@ class TrackResult:
     attempted_ids: IntArray = field(default_factory=lambda: np.zeros(0, np.int64))  # fine-stage points searched
     pyramid: list[Image] = field(default_factory=list)  # this frame's pyramid (for make_keyframe)
     corners: list[Corners] = field(default_factory=list)  # this frame's FAST corners per level
+    scene_depth_m: float = 0.0  # median depth of the pose inliers (0: lost / none)
 
 
 @dataclass
@@ -94,6 +104,7 @@ class _MapArrays:
     source_level: IntArray
     source_uv: FloatArray
     source_kf: IntArray
+    cache: PointCache  # plane hits and templates per row, reused across frames (patch.py)
 
 
 def world_covariance(cov_cam_twist: FloatArray, T_world_cam: FloatArray) -> FloatArray:
@@ -182,6 +193,7 @@ class Tracker:
         self._velocity: FloatArray | None = None  # twist per second, camera frame (left)
         self.lost_frames = 0
         self.last_result: TrackResult | None = None
+        self._scene_depth: float | None = None  # [m] median inlier depth of the last tracked frame
 
     # --- state ------------------------------------------------------------------------------------------------------
     def reset(self, T_world_cam: FloatArray | None = None, t_sample_ns: int = 0) -> None:
@@ -202,15 +214,20 @@ class Tracker:
             if not p.bad and p.source_kf in m.keyframes and len(m.keyframes[p.source_kf].pyramid) > p.source_level
         ]
         n = len(pts)
+        p_world = np.array([p.p_world for p in pts], dtype=np.float64).reshape(n, 3)
+        normal_world = np.array([p.normal_world for p in pts], dtype=np.float64).reshape(n, 3)
+        source_uv = np.array([p.source_uv for p in pts], dtype=np.float64).reshape(n, 2)
+        source_kf = np.array([p.source_kf for p in pts], dtype=np.int64)
         self._arrays = _MapArrays(
             version=m.version,
             reset_counter=m.reset_counter,
             ids=np.array([p.id for p in pts], dtype=np.int64),
-            p_world=np.array([p.p_world for p in pts], dtype=np.float64).reshape(n, 3),
-            normal_world=np.array([p.normal_world for p in pts], dtype=np.float64).reshape(n, 3),
+            p_world=p_world,
+            normal_world=normal_world,
             source_level=np.array([p.source_level for p in pts], dtype=np.int64),
-            source_uv=np.array([p.source_uv for p in pts], dtype=np.float64).reshape(n, 2),
-            source_kf=np.array([p.source_kf for p in pts], dtype=np.int64),
+            source_uv=source_uv,
+            source_kf=source_kf,
+            cache=make_point_cache(p_world, normal_world, source_uv, source_kf, m.keyframes),
         )
         return self._arrays
 
@@ -226,6 +243,22 @@ class Tracker:
             return T_last.copy()
         pred: FloatArray = exp_se3(self._velocity * dt * self.config.velocity_decay_per_frame) @ T_last
         return pred
+
+    def _small_motion(self, t_sample_ns: int) -> FloatArray | None:
+        """The motion model's prediction if its predicted motion since the last frame is below
+        `coarse_min_motion_per_frame` (PTAM: no coarse stage then), else None (no history: always coarse)."""
+        cfg = self.config
+        if cfg.coarse_min_motion_per_frame <= 0.0 or self._velocity is None or self._last is None:
+            return None
+        if self.lost_frames or not self._scene_depth:
+            return None
+        dt = (t_sample_ns - self._last[1]) * 1e-9
+        if not (0.0 < dt <= cfg.max_prior_gap_s):
+            return None
+        xi = self._velocity * dt * cfg.velocity_decay_per_frame
+        if _motion_magnitude(xi, self._scene_depth) >= cfg.coarse_min_motion_per_frame:
+            return None
+        return self._motion_prior(t_sample_ns)
 
     def _update_motion(self, T_cw: FloatArray, t_sample_ns: int, good: bool) -> None:
         if not good:
@@ -281,30 +314,38 @@ class Tracker:
         t1 = time.perf_counter()
         timings["pyramid_fast"] = (t1 - t0) * 1e3
 
-        candidates: list[tuple[FloatArray, bool, float]] = []  # (T_cam_world prior, from relocaliser, coarse radius)
+        # (T_cam_world prior, from relocaliser, coarse radius, run the coarse stage)
+        candidates: list[tuple[FloatArray, bool, float, bool]] = []
+        small = self._small_motion(t_sample_ns)
         if prior_T_world_cam is not None:
-            candidates.append((inverse(np.asarray(prior_T_world_cam, dtype=np.float64)), False, cfg.coarse_radius_px))
+            T_p = inverse(np.asarray(prior_T_world_cam, dtype=np.float64))
+            # A fusion prior skips the coarse stage only if it agrees with a small motion-model prediction.
+            agree = small is not None and (
+                _motion_magnitude(log_se3(T_p @ inverse(small)), self._scene_depth or 1.0)
+                < cfg.coarse_min_motion_per_frame
+            )
+            candidates.append((T_p, False, cfg.coarse_radius_px, not agree))
         elif self.lost_frames == 0 or self.lost_frames < cfg.relocalise_after_lost_frames:
-            mp = self._motion_prior(t_sample_ns)
+            mp = small if small is not None else self._motion_prior(t_sample_ns)
             if mp is not None:
-                candidates.append((mp, False, cfg.coarse_radius_px))
+                candidates.append((mp, False, cfg.coarse_radius_px, small is None))
         reloc_ms = 0.0
         if self.lost_frames >= cfg.relocalise_after_lost_frames and self.map.keyframes:
             tr = time.perf_counter()
             rel = self.relocaliser.find(self.map, pyr, self.camera)
             reloc_ms = (time.perf_counter() - tr) * 1e3
             if rel is not None:
-                candidates.append((inverse(rel.T_world_cam_prior), True, cfg.relocalise_coarse_radius_px))
+                candidates.append((inverse(rel.T_world_cam_prior), True, cfg.relocalise_coarse_radius_px, True))
         if not candidates and self.map.keyframes:
             # Nothing to go on (first frame): start from the newest keyframe.
             kf = self.map.keyframes[max(self.map.keyframes)]
-            candidates.append((kf.T_cam_world, False, cfg.relocalise_coarse_radius_px))
+            candidates.append((kf.T_cam_world, False, cfg.relocalise_coarse_radius_px, True))
         timings["relocalise"] = reloc_ms
 
         prep = prepare_target(pyr, corners)
         result: TrackResult | None = None
-        for T_prior, from_reloc, coarse_radius in candidates:
-            attempt = self._track_from(prep, T_prior, coarse_radius, timings, t_sample_ns, frame_number)
+        for T_prior, from_reloc, coarse_radius, coarse in candidates:
+            attempt = self._track_from(prep, T_prior, coarse_radius, timings, t_sample_ns, frame_number, coarse)
             attempt.relocalised = from_reloc and attempt.quality == "good"
             if result is None or _rank(attempt) > _rank(result):
                 result = attempt
@@ -326,6 +367,7 @@ class Tracker:
 
         lost = result.quality == "lost"
         self.lost_frames = self.lost_frames + 1 if lost else 0
+        self._scene_depth = result.scene_depth_m if not lost and result.scene_depth_m > 0 else None
         self._update_motion(inverse(result.T_world_cam), t_sample_ns, not lost)
         result.pyramid = pyr
         result.corners = corners
@@ -392,6 +434,9 @@ class Tracker:
             self.config.max_patch_score,
             allowed_levels=allowed_levels,
             prepared=prep,  # type: ignore[arg-type]
+            point_cache=arr.cache,
+            cache_rows=idx,
+            subpix_iterations=self.config.subpix_iterations,
         )
 
     def _pose(
@@ -405,6 +450,7 @@ class Tracker:
             level_sigma_px(m.level[sel]),
             iterations=iters,
             tol=self.config.pose_step_tol,
+            relinearise_at=self.config.pose_relinearise_at or None,
         )
 
     def _track_from(
@@ -415,6 +461,7 @@ class Tracker:
         timings: dict[str, float],
         t_sample_ns: int,
         frame_number: int,
+        coarse: bool = True,
     ) -> TrackResult:
         cfg = self.config
         arr = self._map_arrays()
@@ -429,7 +476,9 @@ class Tracker:
         T_cw = T_prior
         did_coarse = False
         n_levels = cfg.pyramid_levels
-        if cfg.coarse_points > 0 and len(idx):
+        timings.setdefault("coarse_search", 0.0)
+        timings.setdefault("coarse_pose", 0.0)
+        if coarse and cfg.coarse_points > 0 and len(idx):
             cand = np.flatnonzero(arr.source_level[idx] >= cfg.coarse_min_level - 1)
             cand = _evenly(cand, 2 * cfg.coarse_points)
             mc = self._search(arr, idx[cand], uv[cand], prep, T_cw, coarse_radius, (cfg.coarse_min_level, n_levels))
@@ -454,7 +503,12 @@ class Tracker:
         # --- fine stage
         tf = time.perf_counter()
         fine = _evenly(np.arange(len(idx)), cfg.fine_points)
-        radius = cfg.fine_radius_px if did_coarse else max(cfg.fine_radius_no_coarse_px, 0.0)
+        if did_coarse:
+            radius = cfg.fine_radius_px
+        elif not coarse:  # skipped: the motion model predicts a small motion
+            radius = cfg.fine_radius_small_motion_px
+        else:
+            radius = cfg.fine_radius_no_coarse_px
         if not did_coarse and coarse_radius > cfg.coarse_radius_px:
             radius = max(radius, coarse_radius / 2.0)
         fidx = idx[fine]
@@ -489,10 +543,12 @@ class Tracker:
         T_wc = inverse(T_cw)
         cov = world_covariance(pr.covariance, T_wc) if pr is not None else self._lost_result(T_cw, 0, 0).covariance
         kf_wanted = False
-        if quality == "good" and pr is not None and self.map.keyframes:
+        scene_depth = 0.0
+        if quality != "lost" and pr is not None:
             pin = arr.p_world[fidx[sel]][pr.inliers]
             depth = (pin @ T_cw[2, :3] + T_cw[2, 3]) if len(pin) else np.zeros(0)
             scene_depth = float(np.median(depth)) if len(depth) else 0.0
+        if quality == "good" and pr is not None and self.map.keyframes:
             newest_ns = max(kf.t_sample_ns for kf in self.map.keyframes.values())
             interval_ok = (t_sample_ns - newest_ns) * 1e-9 >= cfg.keyframe_min_interval_s
             centres = np.array([kf.centre for kf in self.map.keyframes.values()])
@@ -511,7 +567,14 @@ class Tracker:
             t_sample_ns=t_sample_ns,
             frame_number=frame_number,
             attempted_ids=ids_att,
+            scene_depth_m=scene_depth,
         )
+
+
+def _motion_magnitude(xi: FloatArray, scene_depth_m: float) -> float:
+    """PTAM's scaled velocity magnitude of a twist (rho [m], phi [rad]): sqrt((|rho| / depth)^2 + |phi|^2)."""
+    t = float(np.dot(xi[:3], xi[:3])) / (scene_depth_m * scene_depth_m)
+    return math.sqrt(t + float(np.dot(xi[3:], xi[3:])))
 
 
 def _rank(r: TrackResult) -> tuple[int, int]:

@@ -302,3 +302,39 @@ def test_repeated_texture_is_rejected_as_ambiguous():
     match = find_point(p1, m1.keyframes[0], pyr1, corners1, T_cw, cam1, 12.0, uv_pred=truth1 + np.array([1.5, 1.0]))
     assert match is not None and match.subpixel
     assert np.linalg.norm(match.uv - truth1) < 0.2
+
+
+def test_point_cache_reuses_templates_and_keeps_the_results():
+    """`find_points_arrays` with a `PointCache` (the tracker's path): cached plane hits and reused templates give the
+    same matches as the uncached search, and a second search of the same view reuses every template."""
+    from services.vision.patch import find_points_arrays, make_point_cache, point_arrays, prepare_target
+
+    m = cached_map()
+    kf = m.keyframes[0]
+    T_t = moved(kf.T_world_cam, [0.04, 0.01, 0.03, 0.0, 0.02, 0.0])
+    pyr, corners = frame_features(render(T_t, seed=11))
+    T_cw = inverse(T_t)
+    pw, nw, sl, su, sk = point_arrays(list(m.points.values()))
+    rows = np.arange(len(pw))
+    cache = make_point_cache(pw, nw, su, sk, m.keyframes)
+    ref = find_points_arrays(pw, nw, sl, su, sk, m.keyframes, pyr, corners, T_cw, CAMERA, 10.0)
+    for attempt in range(2):
+        prep = prepare_target(pyr, corners)
+        got = find_points_arrays(pw, nw, sl, su, sk, m.keyframes, pyr, corners, T_cw, CAMERA, 10.0, prepared=prep,
+                                 point_cache=cache, cache_rows=rows)  # fmt: skip
+        assert np.array_equal(got.found, ref.found) and np.array_equal(got.subpixel, ref.subpixel)
+        np.testing.assert_allclose(got.uv[got.found], ref.uv[ref.found], atol=1e-4)
+        np.testing.assert_allclose(got.score[got.found], ref.score[ref.found], rtol=1e-9)
+        if attempt == 0:
+            sampled = cache.sampled
+            assert cache.reused == 0 and sampled >= ref.found.sum()
+    assert cache.sampled == sampled and cache.reused >= ref.found.sum()  # the second search sampled nothing new
+    # A slightly different view (well within the refresh limit) still finds the same points.
+    T_t2 = moved(T_t, [0.002, 0.0, 0.0, 0.0, 0.0, 0.0])
+    pyr2, corners2 = frame_features(render(T_t2, seed=12))
+    near = find_points_arrays(pw, nw, sl, su, sk, m.keyframes, pyr2, corners2, inverse(T_t2), CAMERA, 10.0,
+                              point_cache=cache, cache_rows=rows)  # fmt: skip
+    fresh = find_points_arrays(pw, nw, sl, su, sk, m.keyframes, pyr2, corners2, inverse(T_t2), CAMERA, 10.0)
+    both = near.found & fresh.found & near.subpixel & fresh.subpixel
+    assert both.sum() > 0.9 * fresh.found.sum()
+    assert np.median(np.linalg.norm(near.uv[both] - fresh.uv[both], axis=1)) < 0.02

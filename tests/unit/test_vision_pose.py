@@ -116,3 +116,42 @@ def test_helpers():
     assert robust_sigma(np.zeros(10), min_sigma=0.05) == 0.05
     with pytest.raises(ValueError):
         estimate_pose(np.eye(4), np.zeros((3, 3)), np.zeros((2, 2)), FOV)
+
+
+@pytest.mark.parametrize("rotation_only", [False, True])
+def test_fused_fov_linearisation_matches_the_generic_path(rotation_only):
+    """`_linearise`'s fused FOV path == camera.project_jacobian + the chain rule (incl. the axis and behind rows)."""
+    from services.vision import pose as pose_mod
+
+    rng = np.random.default_rng(3)
+    p = np.c_[rng.uniform(-2, 2, (300, 2)), rng.uniform(1.0, 5.0, 300)]
+    p[:3, 2] = -1.0  # behind the camera
+    p[3] = [1e-5, 0.0, 2.0]  # the lens series branch
+    T = exp_se3([0.01, 0.02, -0.03, 0.01, 0.02, 0.0])
+    uv = rng.normal(300.0, 50.0, (300, 2))
+    inv_s = 1.0 / np.power(2.0, rng.integers(0, 4, 300))
+    e, _, r, J = pose_mod._linearise(T, p, uv, FOV, inv_s, rotation_only)
+    pc, Jp, e2, _, r2 = pose_mod._residuals(T, p, uv, FOV, inv_s)
+    J2 = pose_mod._jacobian(Jp, pc, inv_s, rotation_only)
+    ok = np.isfinite(r2)
+    assert np.array_equal(np.isfinite(r), ok) and not ok[:3].any()
+    np.testing.assert_allclose(e[ok], e2[ok], atol=1e-9)
+    np.testing.assert_allclose(J[ok], J2[ok], atol=1e-12 * np.abs(J2[ok]).max())
+
+
+def test_ptam_relinearisation_reaches_the_same_pose():
+    """Re-linearising at iterations 1, 5, 10 only (the tracker's setting) ends within micrometres of re-linearising
+    every iteration, with exact final residuals, the same inliers and the same covariance."""
+    rng = np.random.default_rng(4)
+    T_true = exp_se3([0.05, -0.02, 0.1, 0.01, -0.02, 0.03])
+    p_world, uv = _scene(250, rng, T_true)
+    uv = uv + rng.normal(0.0, 0.5, uv.shape)
+    uv[:40] += rng.uniform(-30, 30, (40, 2))  # gross outliers
+    T0 = exp_se3([0.01, 0.01, -0.01, 0.005, 0.0, -0.005]) @ T_true
+    full = estimate_pose(T0, p_world, uv, FOV, iterations=10, tol=1e-6)
+    ptam = estimate_pose(T0, p_world, uv, FOV, iterations=10, tol=1e-6, relinearise_at=(1, 5, 10))
+    assert np.linalg.norm(log_se3(ptam.T_cam_world @ inverse(full.T_cam_world))) < 1e-5
+    assert np.array_equal(ptam.inliers, full.inliers)
+    np.testing.assert_allclose(ptam.covariance, full.covariance, rtol=1e-3)
+    uv_hat = FOV.project(p_world @ ptam.T_cam_world[:3, :3].T + ptam.T_cam_world[:3, 3])
+    np.testing.assert_allclose(ptam.residuals_px, uv - uv_hat, atol=1e-9)
