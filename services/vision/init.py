@@ -6,12 +6,19 @@ Procedure (the paper: the operator presses "init", the drone moves 10 cm to the 
 2. `add_frame(image)` (optional, any number): the trails are tracked frame to frame (pyramidal Lucas-Kanade with a
    forward-backward check), as PTAM does with its intermediate frames; without it, `finish` tracks keyframe 1
    directly into keyframe 2.
-3. `finish(kf2_image, camera2, baseline_m)`: track into keyframe 2, unproject both ends to undistorted normalised
-   coordinates (`camera.unproject`, any lens model; the second camera may differ, e.g. EuRoC cam1), five-point
-   essential matrix with RANSAC (`cv2.findEssentialMat` with an identity K, the threshold scaled from pixels by the
-   local focal length), `cv2.recoverPose`, degeneracy checks, triangulation with cheirality, parallax and
-   reprojection checks, then a bundle adjustment (bundle.py) with keyframe 1 fixed and the scale held by the
-   baseline.
+3. `finish(kf2_image, camera2, baseline_m, motion_prior_cam1=None)`: track into keyframe 2, drop ambiguous tracks
+   (`ambiguous_tracks`: repeated texture such as a radiator's fins, where LK and its forward-backward check lock one
+   period off, and edges), unproject both ends to undistorted normalised coordinates (`camera.unproject`, any lens
+   model; the second camera may differ, e.g. EuRoC cam1), then both models with RANSAC (identity K, the threshold
+   scaled from pixels by the local focal length): the five-point essential matrix and a homography. As in ORB-SLAM,
+   the homography is chosen when S_H / (S_H + S_E) > `homography_ratio` (a plane, the essential matrix's degenerate
+   case; PTAM initialises from a homography always). The chosen model's decompositions are ranked by cheirality;
+   a motion prior (the filter's direction of the move, keyframe-1 camera frame) rejects solutions farther than
+   `max_prior_angle_deg` from it and decides a plane's twofold ambiguity (without a prior such an ambiguity fails);
+   a planar choice whose solutions all contradict the prior falls back to the essential matrix. Then degeneracy
+   checks (below, plus: the tracks must fix the translation direction, `max_direction_sigma_deg`), triangulation with
+   cheirality, parallax and reprojection checks, and a bundle adjustment (bundle.py) with keyframe 1 fixed and the
+   scale held by the baseline.
 
 Degeneracy. A pure rotation (or a move too small for the scene depth) makes the essential matrix meaningless. Two
 tests, both on the essential-matrix inliers: a rotation-only model (the best rotation between the rays, Kabsch)
@@ -42,10 +49,10 @@ import numpy.typing as npt
 
 from services.vision.bundle import BundleResult, global_bundle_adjust, unproject_with_scale
 from services.vision.epipolar import parallax_deg, reprojection_px, triangulate
-from services.vision.features import Corners, build_pyramid, detect_fast
+from services.vision.features import Corners, build_pyramid, detect_fast, half_sample
 from services.vision.map import Camera, Keyframe, Map
 from services.vision.mapper_config import BundleConfig, InitConfig
-from services.vision.se3 import inverse, make_pose
+from services.vision.se3 import exp_so3, hat, inverse, make_pose
 
 FloatArray = npt.NDArray[np.float64]
 Image = npt.NDArray[np.uint8]
@@ -122,18 +129,55 @@ def track_lk(prev: Image, nxt: Image, uv: FloatArray, config: InitConfig) -> tup
     p0 = uv.astype(np.float32).reshape(-1, 1, 2)
     win = (config.lk_window_px, config.lk_window_px)
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, config.lk_iterations, 0.01)
-    p1, st1, _ = cv2.calcOpticalFlowPyrLK(
-        prev, nxt, p0, p0.copy(), winSize=win, maxLevel=config.lk_levels - 1, criteria=crit
-    )
-    p0b, st2, _ = cv2.calcOpticalFlowPyrLK(
-        nxt, prev, p1, p0.copy(), winSize=win, maxLevel=config.lk_levels - 1, criteria=crit
-    )
+    lv, eig = config.lk_levels - 1, config.lk_min_eig
+    p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev, nxt, p0, p0.copy(), winSize=win, maxLevel=lv, criteria=crit,
+                                          minEigThreshold=eig)  # fmt: skip
+    p0b, st2, _ = cv2.calcOpticalFlowPyrLK(nxt, prev, p1, p0.copy(), winSize=win, maxLevel=lv, criteria=crit,
+                                           minEigThreshold=eig)  # fmt: skip
     fb = np.linalg.norm(p0b.reshape(-1, 2) - p0.reshape(-1, 2), axis=1)
     out = p1.reshape(-1, 2).astype(np.float64)
     h, w = nxt.shape
     inside = (out[:, 0] >= 0) & (out[:, 0] <= w - 1) & (out[:, 1] >= 0) & (out[:, 1] <= h - 1)
     ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb <= config.fb_max_px) & inside
     return out, ok
+
+
+def ambiguous_tracks(
+    img1: Image, img2: Image, uv1: FloatArray, uv2: FloatArray, config: InitConfig
+) -> npt.NDArray[np.bool_]:
+    """Which tracks are ambiguous: keyframe 1's patch at `uv1` matches keyframe 2 (zero-mean SSD, on pyramid level
+    `ambiguity_level`) about as well somewhere farther than `ambiguity_exclusion_px` from `uv2` (within
+    `ambiguity_radius_px`) as at `uv2` itself. That is repeated texture (a radiator's fins: LK and its
+    forward-backward check both lock one period off, consistently) and the aperture problem (an edge: the match
+    slides along it). Both are invisible to LK's own checks."""
+    out = np.zeros(len(uv1), dtype=bool)
+    if len(uv1) == 0 or config.ambiguity_radius_px <= 0:
+        return out
+    a, b = img1, _match_brightness(img2, img1)
+    for _ in range(config.ambiguity_level):
+        a, b = half_sample(a), half_sample(b)
+    sc = float(1 << config.ambiguity_level)
+    u1, u2 = (uv1 + 0.5) / sc - 0.5, (uv2 + 0.5) / sc - 0.5
+    fa, fb = a.astype(np.float32), b.astype(np.float32)
+    hw = config.ambiguity_half_px
+    R = max(1, math.ceil(config.ambiguity_radius_px / sc))
+    n = (2 * hw + 1) ** 2
+    yy, xx = np.mgrid[-R : R + 1, -R : R + 1]
+    d2 = (xx * xx + yy * yy).astype(np.float64)
+    near = d2 <= (config.ambiguity_exclusion_px / sc) ** 2
+    far = ~near & (d2 <= (config.ambiguity_radius_px / sc) ** 2)
+    side = 2 * hw + 1
+    ones = np.ones((side, side), np.float32)
+    for i in range(len(uv1)):
+        T = cv2.getRectSubPix(fa, (side, side), (float(u1[i, 0]), float(u1[i, 1])))
+        T = T - T.mean()
+        S = cv2.getRectSubPix(fb, (side + 2 * R, side + 2 * R), (float(u2[i, 0]), float(u2[i, 1])))
+        sq = cv2.matchTemplate(S, T, cv2.TM_SQDIFF)  # sum (S - T)^2 = ZMSSD + (sum S)^2 / n (T has zero mean)
+        s1 = cv2.matchTemplate(S, ones, cv2.TM_CCORR)
+        z = sq - s1 * s1 / n
+        best = float(z[near].min())
+        out[i] = best > config.ambiguity_ratio * max(float(z[far].min()), 1e-6)
+    return out
 
 
 def _match_brightness(image: Image, reference: Image) -> Image:
@@ -161,6 +205,133 @@ def _angles_deg(a: FloatArray, b: FloatArray) -> FloatArray:
     return out
 
 
+_CHI2_1DOF_95 = 3.841  # chi-square 95 % quantiles (ORB-SLAM's thresholds: a point-line distance has 1 dof, ...
+_CHI2_2DOF_95 = 5.991  # ... a point-point transfer 2)
+
+
+def homography_score(H: FloatArray, xy1: FloatArray, xy2: FloatArray, sigma: float) -> float:
+    """ORB-SLAM's score of a homography (x2 ~ H x1, normalised coordinates): the sum over both transfer directions of
+    chi2_2dof - d^2 / sigma^2 for the correspondences whose squared transfer error is below the threshold."""
+    try:
+        Hi = np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        return 0.0
+    total = 0.0
+    for M, a, b in ((H, xy1, xy2), (Hi, xy2, xy1)):
+        q = np.c_[a, np.ones(len(a))] @ M.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            e2 = np.sum((q[:, :2] / q[:, 2:3] - b) ** 2, axis=1) / sigma**2
+        e2 = np.where(np.isfinite(e2), e2, np.inf)
+        total += float(np.sum(np.where(e2 < _CHI2_2DOF_95, _CHI2_2DOF_95 - e2, 0.0)))
+    return total
+
+
+def essential_score(E: FloatArray, xy1: FloatArray, xy2: FloatArray, sigma: float) -> float:
+    """ORB-SLAM's score of an essential matrix: per image, chi2_2dof - d^2 / sigma^2 for the correspondences whose
+    squared distance d^2 to the epipolar line is below the 1-dof threshold (the same offset as the homography's, so
+    the two scores compare)."""
+    h1, h2 = np.c_[xy1, np.ones(len(xy1))], np.c_[xy2, np.ones(len(xy2))]
+    total = 0.0
+    for ln, x in ((h1 @ E.T, h2), (h2 @ E, h1)):  # epipolar lines in image 2, then in image 1
+        with np.errstate(divide="ignore", invalid="ignore"):
+            e2 = np.sum(ln * x, axis=1) ** 2 / (ln[:, 0] ** 2 + ln[:, 1] ** 2) / sigma**2
+        e2 = np.where(np.isfinite(e2), e2, np.inf)
+        total += float(np.sum(np.where(e2 < _CHI2_1DOF_95, _CHI2_2DOF_95 - e2, 0.0)))
+    return total
+
+
+@dataclass
+class _Solution:
+    """A relative pose hypothesis: x2 = R x1 + t with |t| = 1, and its cheirality count."""
+
+    model: str  # "essential" | "homography"
+    R: FloatArray
+    t: FloatArray
+    good: npt.NDArray[np.bool_]  # of the model's inliers: triangulated in front of both cameras, not too far
+    prior_angle_deg: float = math.nan
+
+    @property
+    def n_good(self) -> int:
+        return int(self.good.sum())
+
+    @property
+    def centre_dir(self) -> FloatArray:
+        """Direction of keyframe 2's centre in keyframe 1's camera frame (-R^T t)."""
+        c: FloatArray = -self.R.T @ self.t
+        return c / max(float(np.linalg.norm(c)), 1e-12)
+
+
+def _essential_poses(E: FloatArray) -> list[tuple[FloatArray, FloatArray]]:
+    """The four (R, t) of an essential matrix (|t| = 1)."""
+    R_a, R_b, t_e = cv2.decomposeEssentialMat(E)
+    t = np.asarray(t_e, dtype=np.float64).ravel()
+    return [(np.asarray(Rc, dtype=np.float64), tc) for Rc in (R_a, R_b) for tc in (t, -t)]
+
+
+def _cheirality(
+    R: FloatArray, t: FloatArray, xy1: FloatArray, xy2: FloatArray, max_depth: float
+) -> npt.NDArray[np.bool_]:
+    """Correspondences triangulated (unit baseline) in front of both cameras and within `max_depth` baselines."""
+    p = triangulate(np.eye(4), xy1, inverse(make_pose(R, t)), xy2)
+    with np.errstate(invalid="ignore"):
+        z2 = (p @ R.T + t)[:, 2]
+        ok: npt.NDArray[np.bool_] = (
+            np.all(np.isfinite(p), axis=1) & (p[:, 2] > 0) & (z2 > 0) & (np.linalg.norm(p, axis=1) <= max_depth)
+        )
+    return ok
+
+
+def _sampson(R: FloatArray, t: FloatArray, h1: FloatArray, h2: FloatArray) -> FloatArray:
+    """Signed Sampson distances (normalised units) of homogeneous correspondences under E = [t]x R."""
+    E = hat(t) @ R
+    Ex1 = h1 @ E.T
+    Etx2 = h2 @ E
+    den = np.sqrt(Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2)
+    out: FloatArray = np.sum(h2 * Ex1, axis=1) / np.maximum(den, 1e-300)
+    return out
+
+
+def direction_sigma_deg(R: FloatArray, t: FloatArray, xy1: FloatArray, xy2: FloatArray) -> float:
+    """How well the correspondences fix the translation direction: the largest 1-sigma axis [deg] of its marginal
+    covariance under the epipolar (Sampson) residuals, rotation free (a first-order estimate, the residuals' own
+    RMS as the noise). Far scenes leave it large: a small rotation absorbs most of a sideways move."""
+    h1, h2 = np.c_[xy1, np.ones(len(xy1))], np.c_[xy2, np.ones(len(xy2))]
+    tu = t / float(np.linalg.norm(t))
+    a = np.array([1.0, 0.0, 0.0]) if abs(tu[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    b1 = np.cross(tu, a)
+    b1 /= np.linalg.norm(b1)
+    b2 = np.cross(tu, b1)
+
+    def resid(d: FloatArray) -> FloatArray:
+        tt = tu + d[3] * b1 + d[4] * b2
+        return _sampson(exp_so3(d[:3]) @ R, tt / np.linalg.norm(tt), h1, h2)
+
+    r0 = resid(np.zeros(5))
+    J = np.empty((len(r0), 5))
+    eps = 1e-6
+    for k in range(5):
+        d = np.zeros(5)
+        d[k] = eps
+        J[:, k] = (resid(d) - resid(-d)) / (2 * eps)
+    sigma2 = float(np.mean(r0**2))
+    try:
+        cov = np.linalg.inv(J.T @ J) * sigma2
+    except np.linalg.LinAlgError:
+        return math.inf
+    ev = np.linalg.eigvalsh(cov[3:, 3:])
+    return math.degrees(math.sqrt(max(float(ev.max()), 0.0)))
+
+
+def _angle_between_deg(a: FloatArray, b: FloatArray) -> float:
+    c = float(a @ b) / max(float(np.linalg.norm(a) * np.linalg.norm(b)), 1e-300)
+    return math.degrees(math.acos(min(1.0, max(-1.0, c))))
+
+
+def _fmt_dir(d: FloatArray) -> str:
+    """A keyframe-1 camera-frame direction in words (x right, y down, z forward)."""
+    return f"({d[0]:+.2f} right, {-d[1]:+.2f} up, {d[2]:+.2f} forward)"
+
+
 @dataclass
 class InitResult:
     """Outcome of `Initialiser.finish`. On failure ok is False, `reason` says why and `map` is None."""
@@ -169,6 +340,11 @@ class InitResult:
     reason: str = ""
     map: Map | None = None
     T_cam2_cam1: FloatArray | None = None  # metric relative pose (x2 = R x1 + t)
+    model: str = ""  # the model the relative pose came from: "essential" | "homography" ("" before the choice)
+    homography_ratio: float = math.nan  # S_H / (S_H + S_E) (ORB-SLAM's R_H; above InitConfig.homography_ratio: H)
+    prior_angle_deg: float = math.nan  # angle between the chosen solution's and the prior's direction (nan: no prior)
+    n_ambiguous: int = 0  # tracks dropped as ambiguous (repeated texture, edges)
+    direction_sigma_deg: float = math.nan  # 1-sigma uncertainty of the translation direction the tracks give
     n_tracked: int = 0
     n_inliers: int = 0
     n_points: int = 0
@@ -258,10 +434,16 @@ class Initialiser:
         camera2: Camera | None = None,
         baseline_m: float = 0.1,
         *,
+        motion_prior_cam1: npt.ArrayLike | None = None,
         frame_number: int = 0,
         t_sample_ns: int = 0,
     ) -> InitResult:
-        """Take keyframe 2 after a move of `baseline_m` [m] and build the map (or fail with a reason)."""
+        """Take keyframe 2 after a move of `baseline_m` [m] and build the map (or fail with a reason).
+
+        `motion_prior_cam1`: the direction of keyframe 2's centre in keyframe 1's camera frame as another sensor
+        (the filter) saw it, trusted to ~30 deg. Solutions farther than `InitConfig.max_prior_angle_deg` from it are
+        not used (the other model's agreeing solution is tried; if none agrees, the init fails saying so), and a
+        smaller median parallax (`min_median_parallax_prior_deg`) is accepted."""
         t0 = time.perf_counter()
         s = self._require()
         cam2 = camera2 or s.camera
@@ -269,13 +451,25 @@ class Initialiser:
             raise ValueError(f"image {kf2_image.shape} does not match the camera's {cam2.height}x{cam2.width}")
         if not (math.isfinite(baseline_m) and baseline_m > 0):
             raise ValueError(f"baseline_m = {baseline_m} m must be > 0")
+        prior: FloatArray | None = None
+        if motion_prior_cam1 is not None:
+            prior = np.asarray(motion_prior_cam1, dtype=np.float64).reshape(3)
+            nrm = float(np.linalg.norm(prior))
+            if not (np.all(np.isfinite(prior)) and nrm > 1e-9):
+                raise ValueError(f"motion_prior_cam1 = {prior} must be a finite non-zero direction")
+            prior = prior / nrm
         stages: dict[str, float] = {}
         idx = np.flatnonzero(s.alive)
         uv2_all, ok = track_lk(s.prev, kf2_image, s.cur[idx], self.config)
         idx, uv2 = idx[ok], uv2_all[ok]
         uv1 = s.uv1[idx]
         stages["track"] = (time.perf_counter() - t0) * 1e3
-        res = self._geometry(uv1, uv2, s.camera, cam2, baseline_m)
+        t1 = time.perf_counter()
+        amb = ambiguous_tracks(s.image, kf2_image, uv1, uv2, self.config)
+        uv1, uv2 = uv1[~amb], uv2[~amb]
+        stages["ambiguity"] = (time.perf_counter() - t1) * 1e3
+        res = self._geometry(uv1, uv2, s.camera, cam2, baseline_m, prior)
+        res.n_ambiguous = int(amb.sum())
         res.stages_ms = stages
         if res.ok:
             t1 = time.perf_counter()
@@ -289,7 +483,15 @@ class Initialiser:
 
     # --- geometry ---------------------------------------------------------------------------------------------------
 
-    def _geometry(self, uv1: FloatArray, uv2: FloatArray, cam1: Camera, cam2: Camera, baseline: float) -> InitResult:
+    def _geometry(
+        self,
+        uv1: FloatArray,
+        uv2: FloatArray,
+        cam1: Camera,
+        cam2: Camera,
+        baseline: float,
+        prior: FloatArray | None = None,
+    ) -> InitResult:
         cfg = self.config
         res = InitResult(ok=False, n_tracked=len(uv1))
         if len(uv1) < cfg.min_tracked:
@@ -307,54 +509,108 @@ class Initialiser:
         E, mask = cv2.findEssentialMat(
             xy1, xy2, np.eye(3), method=cv2.RANSAC, prob=cfg.ransac_confidence, threshold=thr, maxIters=2000
         )
-        if E is None or E.shape != (3, 3) or mask is None:
-            res.reason = "essential matrix estimation failed (degenerate correspondences)"
+        H, mask_h = cv2.findHomography(
+            xy1, xy2, cv2.RANSAC, math.sqrt(_CHI2_2DOF_95) * thr, maxIters=2000, confidence=cfg.ransac_confidence
+        )
+        e_ok = E is not None and E.shape == (3, 3) and mask is not None
+        h_ok = H is not None and H.shape == (3, 3) and mask_h is not None and np.all(np.isfinite(H))
+        if not e_ok and not h_ok:
+            res.reason = "essential matrix and homography estimation failed (degenerate correspondences)"
             return res
-        inl = mask.ravel().astype(bool)
-        res.n_inliers = int(inl.sum())
+        inl_e = mask.ravel().astype(bool) if e_ok else np.zeros(len(xy1), dtype=bool)
+        inl_h = mask_h.ravel().astype(bool) if h_ok else np.zeros(len(xy1), dtype=bool)
+        s_e = essential_score(np.asarray(E, dtype=np.float64), xy1, xy2, thr) if e_ok else 0.0
+        s_h = homography_score(H, xy1, xy2, thr) if h_ok else 0.0
+        res.homography_ratio = s_h / (s_h + s_e) if s_h + s_e > 0 else math.nan
+        res.n_inliers = int(max(inl_e.sum(), inl_h.sum()))
         if res.n_inliers < cfg.min_inliers:
-            res.reason = f"too few essential-matrix inliers: {res.n_inliers} < {cfg.min_inliers}"
+            res.reason = (
+                f"too few inliers: essential matrix {int(inl_e.sum())}, homography {int(inl_h.sum())} "
+                f"< {cfg.min_inliers}"
+            )
             return res
         rays1 = np.c_[xy1, np.ones(len(xy1))]
         rays2 = np.c_[xy2, np.ones(len(xy2))]
         rays1 /= np.linalg.norm(rays1, axis=1, keepdims=True)
         rays2 /= np.linalg.norm(rays2, axis=1, keepdims=True)
+        inl = inl_e if inl_e.sum() >= cfg.min_inliers else inl_h
         R_rot = _kabsch(rays1[inl], rays2[inl])
         res.rotation_only_residual_deg = float(np.median(_angles_deg((R_rot @ rays1[inl].T).T, rays2[inl])))
         rot_px = math.radians(res.rotation_only_residual_deg) * f_eff
-        h1 = np.c_[xy1[inl], np.ones(int(inl.sum()))]
-        h2 = np.c_[xy2[inl], np.ones(int(inl.sum()))]
-        Ex1 = h1 @ E.T
-        Etx2 = h2 @ E
-        num = np.sum(h2 * Ex1, axis=1) ** 2
-        den = Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2
-        res.essential_residual_px = float(np.median(np.sqrt(num / np.maximum(den, 1e-300)))) * f_eff  # Sampson
-        if rot_px < cfg.min_rotation_residual_px or rot_px < cfg.rotation_residual_ratio * res.essential_residual_px:
+        if e_ok and inl_e.sum() >= cfg.min_inliers:
+            h1 = np.c_[xy1[inl_e], np.ones(int(inl_e.sum()))]
+            h2 = np.c_[xy2[inl_e], np.ones(int(inl_e.sum()))]
+            Ex1 = h1 @ E.T
+            Etx2 = h2 @ E
+            num = np.sum(h2 * Ex1, axis=1) ** 2
+            den = Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2
+            res.essential_residual_px = float(np.median(np.sqrt(num / np.maximum(den, 1e-300)))) * f_eff  # Sampson
+        ref_px = res.essential_residual_px if math.isfinite(res.essential_residual_px) else 0.0
+        if rot_px < cfg.min_rotation_residual_px or rot_px < cfg.rotation_residual_ratio * ref_px:
             res.reason = (
                 f"pure rotation: a rotation alone explains the motion to {rot_px:.2f} px (median), hardly worse than "
                 f"the essential matrix ({res.essential_residual_px:.2f} px); the camera must translate (move "
-                "sideways) between the keyframes"
+                "sideways, and the farther the scene, the farther) between the keyframes"
             )
             return res
-        # The overload with distanceThresh: the short one counts points beyond 50 baselines as behind the cameras,
-        # which throws away a big room's far walls (gymnasium: 10-20 m at an 18 cm baseline).
-        _, R, t_unit, pose_mask, _ = cv2.recoverPose(
-            E, xy1, xy2, np.eye(3), distanceThresh=float(cfg.max_depth_baselines), mask=mask.copy()
-        )
-        inl = inl & (pose_mask.ravel() > 0)
+        # The candidate relative poses of both models, each with its cheirality count on that model's inliers.
+        max_depth = float(cfg.max_depth_baselines)
+        sols: dict[str, list[_Solution]] = {"essential": [], "homography": []}
+        if e_ok and inl_e.sum() >= cfg.min_inliers:
+            for Rc, tc in _essential_poses(np.asarray(E, dtype=np.float64)):
+                ok_c = _cheirality(Rc, tc, xy1[inl_e], xy2[inl_e], max_depth)
+                sols["essential"].append(_Solution("essential", Rc, tc, ok_c))
+        if h_ok and inl_h.sum() >= cfg.min_inliers:
+            n_h, Rs, ts, _ = cv2.decomposeHomographyMat(H, np.eye(3))
+            for k in range(int(n_h)):
+                tc = np.asarray(ts[k], dtype=np.float64).ravel()
+                if float(np.linalg.norm(tc)) < 1e-9:
+                    continue
+                tc = tc / float(np.linalg.norm(tc))
+                Rc = np.asarray(Rs[k], dtype=np.float64)
+                ok_c = _cheirality(Rc, tc, xy1[inl_h], xy2[inl_h], max_depth)
+                sols["homography"].append(_Solution("homography", Rc, tc, ok_c))
+        if prior is not None:
+            for lst in sols.values():
+                for sol in lst:
+                    sol.prior_angle_deg = _angle_between_deg(sol.centre_dir, prior)
+        # A planar (or far) scene prefers the homography, but the essential matrix stays valid there, only worse
+        # conditioned: it is the fallback. A scene the homography does not explain gets no homography solution.
+        preferred = "homography" if res.homography_ratio > cfg.homography_ratio else "essential"
+        order = ["homography", "essential"] if preferred == "homography" else ["essential"]
+        chosen, why_not = self._choose(sols, order, prior, rays1, rays2, inl_e, inl_h)
+        if chosen is None:
+            res.model = preferred
+            res.reason = why_not
+            return res
+        res.model = chosen.model
+        res.prior_angle_deg = chosen.prior_angle_deg
+        inl = (inl_h if chosen.model == "homography" else inl_e).copy()
+        inl[np.flatnonzero(inl)[~chosen.good]] = False
         res.n_inliers = int(inl.sum())
         if res.n_inliers < cfg.min_inliers:
             res.reason = f"too few inliers in front of both cameras: {res.n_inliers} < {cfg.min_inliers}"
             return res
-        t = np.asarray(t_unit, dtype=np.float64).ravel()
-        t = t / max(float(np.linalg.norm(t)), 1e-12) * baseline
+        R = chosen.R
+        t = chosen.t * baseline
         T21 = make_pose(R, t)
         par_all = _angles_deg((R @ rays1[inl].T).T, rays2[inl])
         res.median_parallax_deg = float(np.median(par_all))
-        if res.median_parallax_deg < cfg.min_median_parallax_deg:
+        res.direction_sigma_deg = direction_sigma_deg(R, chosen.t, xy1[inl], xy2[inl])
+        if not res.direction_sigma_deg <= cfg.max_direction_sigma_deg:
             res.reason = (
-                f"too little parallax: median {res.median_parallax_deg:.2f} deg < {cfg.min_median_parallax_deg} deg "
-                "(baseline too small for the scene depth)"
+                f"the images do not fix the direction of the move: +-{res.direction_sigma_deg:.1f} deg (1 sigma) > "
+                f"{cfg.max_direction_sigma_deg:g} deg from {res.n_inliers} inliers, median parallax "
+                f"{res.median_parallax_deg:.2f} deg (the scene is too far for this baseline, or its texture too "
+                "sparse); move farther between the keyframes"
+            )
+            return res
+        min_par = cfg.min_median_parallax_prior_deg if prior is not None else cfg.min_median_parallax_deg
+        if res.median_parallax_deg < min_par:
+            res.reason = (
+                f"too little parallax: median {res.median_parallax_deg:.2f} deg < {min_par} deg (baseline too small "
+                f"for the scene depth: move farther, about {baseline * min_par / res.median_parallax_deg:.2f} m, "
+                "between the keyframes)"
             )
             return res
         # Triangulate in keyframe-1 coordinates.
@@ -385,6 +641,67 @@ class Initialiser:
         res.T_cam2_cam1 = T21
         self._tri = (uv1[sel][keep], uv2[sel][keep], p[keep])
         return res
+
+    def _choose(
+        self,
+        sols: dict[str, list[_Solution]],
+        order: list[str],
+        prior: FloatArray | None,
+        rays1: FloatArray,
+        rays2: FloatArray,
+        inl_e: npt.NDArray[np.bool_],
+        inl_h: npt.NDArray[np.bool_],
+    ) -> tuple[_Solution | None, str]:
+        """The relative pose to build on, or None and why. Per model (the preferred one first), the solutions putting
+        nearly as many points in front of both cameras as the best one are plausible; with a prior, the plausible
+        one that agrees with it (within `max_prior_angle_deg`) wins, else the other model is tried; without one, the
+        best wins unless a plane's homography leaves two distinct motions (then nothing decides between them)."""
+        cfg = self.config
+        notes: list[str] = []
+        for model in order:
+            lst = sols[model]
+            if not lst:
+                continue
+            best_n = max(sol.n_good for sol in lst)
+            if best_n < cfg.min_inliers:
+                notes.append(f"{model}: at most {best_n} points in front of both cameras")
+                continue
+            plausible = sorted(
+                (sol for sol in lst if sol.n_good >= cfg.solution_ambiguity_ratio * best_n),
+                key=lambda sol: -sol.n_good,
+            )
+            if prior is not None:
+                agree = [sol for sol in plausible if sol.prior_angle_deg <= cfg.max_prior_angle_deg]
+                if agree:
+                    return agree[0], ""
+                near = min(plausible, key=lambda sol: sol.prior_angle_deg)
+                m = (inl_h if model == "homography" else inl_e).copy()
+                m[np.flatnonzero(m)[~near.good]] = False
+                par = float(np.median(_angles_deg((near.R @ rays1[m].T).T, rays2[m])))
+                notes.append(
+                    f"the {model} moves keyframe 2 towards {_fmt_dir(near.centre_dir)}, {near.prior_angle_deg:.0f} "
+                    f"deg from the motion prior {_fmt_dir(prior)} (max {cfg.max_prior_angle_deg:g} deg; median "
+                    f"parallax {par:.2f} deg)"
+                )
+                continue
+            best = plausible[0]
+            rivals = [sol for sol in plausible[1:] if _angle_between_deg(sol.centre_dir, best.centre_dir) > 10.0]
+            if model == "homography" and rivals:
+                notes.append(
+                    f"planar scene: the homography's motions towards {_fmt_dir(best.centre_dir)} and "
+                    f"{_fmt_dir(rivals[0].centre_dir)} explain the images equally well ({best.n_good} and "
+                    f"{rivals[0].n_good} points in front); a motion prior would decide"
+                )
+                return None, notes[-1]
+            return best, ""
+        if prior is not None:
+            return None, (
+                "no solution agrees with the motion prior: "
+                + "; ".join(notes)
+                + ". Either the prior is wrong, or the parallax is too small to show the direction (a far scene): "
+                "move farther between the keyframes"
+            )
+        return None, "no usable relative pose: " + ("; ".join(notes) or "no solution")
 
     def _build_map(
         self,

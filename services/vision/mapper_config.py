@@ -73,11 +73,44 @@ class InitConfig:
     lk_levels: int = 4  # LK pyramid levels (0-based max level + 1)
     lk_iterations: int = 30  # LK iterations per level
     fb_max_px: float = 0.7  # [px] forward-backward check: max distance of the back-tracked point from its start
+    # [-] LK's minEigThreshold (min eigenvalue of the window's gradient matrix / window area, OpenCV's default 1e-4):
+    # it drops flat windows, but not repeated texture: measured on bare-wall, the radiator's tracks that locked one
+    # fin period (30 px) off had eigenvalues 0.004-0.017, above most good plaster tracks (~0.0015).
+    lk_min_eig: float = 1e-4
+    # Ambiguous tracks (repeated texture, an edge's aperture problem): keyframe 1's patch is compared (zero-mean SSD)
+    # with keyframe 2 around the tracked position on pyramid level `ambiguity_level`; a track whose best match
+    # within `ambiguity_exclusion_px` is not clearly better than the best one farther out (up to
+    # `ambiguity_radius_px`) — ratio above `ambiguity_ratio` — is dropped. Measured on bare-wall (10 cm right, 15 cm
+    # up): all 93 tracks one radiator fin off are dropped at 0.5, 89 at 0.7; college-room keeps 89 % / 95 %.
+    ambiguity_level: int = 1  # pyramid level of the test (0: full resolution, slower)
+    ambiguity_half_px: int = 5  # [level px] half side of the compared patch (11 x 11 on level 1 = 22 px)
+    ambiguity_radius_px: float = 40.0  # [px] search radius around the tracked position (0: no ambiguity test)
+    ambiguity_exclusion_px: float = 8.0  # [px] matches this close to the tracked position are "the same"
+    ambiguity_ratio: float = 0.7  # [-] drop tracks with best ZMSSD > ratio x the best ZMSSD outside the exclusion
     ransac_threshold_px: float = 1.0  # [px] five-point RANSAC inlier threshold (converted with the mean focal length)
     ransac_confidence: float = 0.999  # [-]
+    # Model selection (ORB-SLAM's): both a homography and an essential matrix are fitted, each scored with the
+    # truncated chi-square score of its symmetric transfer / epipolar errors (sigma = ransac_threshold_px); the
+    # homography is chosen when S_H / (S_H + S_E) exceeds this (a planar scene, e.g. a bare wall, is the essential
+    # matrix's degenerate case).
+    homography_ratio: float = 0.45
+    # [-] a solution (of the chosen model's decompositions) counts as ambiguous with the best when it puts at least
+    # this fraction of the best's points in front of both cameras (a plane's two homography solutions: both ~all)
+    solution_ambiguity_ratio: float = 0.75
+    # [deg] with a motion prior, solutions moving keyframe 2 farther than this from the prior direction are rejected
+    max_prior_angle_deg: float = 35.0
+    # [deg] the direction of the move must be fixed by the images, not only by the prior: the largest 1-sigma axis
+    # of its first-order covariance under the epipolar residuals (init.direction_sigma_deg) may be at most this.
+    # Measured (10 cm right + 15 cm up, 5 seeds each): college-room 0.1-0.6 deg, bare-wall 0.2-0.3, house-frontage
+    # at 2x the move 0.2-1.0; gymnasium 1.6-2.9 (the prior-guarded results 4.7-12.5 deg off), at 2x 0.9-6.5
+    # (0.7-17.8 deg off: the 17.8 at 2.2). It underestimates the real error 2-4x (systematic track errors).
+    max_direction_sigma_deg: float = 1.5
     max_reprojection_px: float = 2.0  # [px] triangulated points must reproject this well in both keyframes
     min_point_parallax_deg: float = 0.3  # [deg] points with less parallax (ill-defined depth) are not kept
     min_median_parallax_deg: float = 0.5  # [deg] below this the move is too small for the scene depth: fail
+    # [deg] the same when a motion prior is given and the solution agrees with it (the prior then guards the
+    # translation direction that small parallax leaves ill-determined)
+    min_median_parallax_prior_deg: float = 0.35
     min_rotation_residual_px: float = 0.5  # [px] a pure rotation explaining the tracks this well (median): fail
     rotation_residual_ratio: float = 2.0  # [-] ... or less than this factor x the essential matrix's own residual
     min_tracked: int = 100  # correspondences needed after tracking
@@ -97,11 +130,27 @@ class InitConfig:
         _in("lk_levels", self.lk_levels, 1, 8)
         _in("lk_iterations", self.lk_iterations, 1, 200)
         _in("fb_max_px", self.fb_max_px, 0.01, 10.0, "px")
+        _in("lk_min_eig", self.lk_min_eig, 0.0, 1.0)
+        _in("ambiguity_level", self.ambiguity_level, 0, 3)
+        _in("ambiguity_half_px", self.ambiguity_half_px, 2, 20, "px")
+        _in("ambiguity_radius_px", self.ambiguity_radius_px, 0.0, 200.0, "px")
+        _in("ambiguity_exclusion_px", self.ambiguity_exclusion_px, 1.0, 50.0, "px")
+        _check(
+            self.ambiguity_radius_px == 0 or self.ambiguity_radius_px > self.ambiguity_exclusion_px,
+            f"ambiguity_radius_px = {self.ambiguity_radius_px} px must be 0 or > ambiguity_exclusion_px = "
+            f"{self.ambiguity_exclusion_px} px",
+        )
+        _in("ambiguity_ratio", self.ambiguity_ratio, 0.05, 1.0)
         _in("ransac_threshold_px", self.ransac_threshold_px, 0.05, 20.0, "px")
         _in("ransac_confidence", self.ransac_confidence, 0.5, 0.999999)
+        _in("homography_ratio", self.homography_ratio, 0.0, 1.0)
+        _in("solution_ambiguity_ratio", self.solution_ambiguity_ratio, 0.1, 1.0)
+        _in("max_prior_angle_deg", self.max_prior_angle_deg, 1.0, 90.0, "deg")
+        _in("max_direction_sigma_deg", self.max_direction_sigma_deg, 0.05, 90.0, "deg")
         _in("max_reprojection_px", self.max_reprojection_px, 0.1, 20.0, "px")
         _in("min_point_parallax_deg", self.min_point_parallax_deg, 0.0, 30.0, "deg")
         _in("min_median_parallax_deg", self.min_median_parallax_deg, 0.0, 30.0, "deg")
+        _in("min_median_parallax_prior_deg", self.min_median_parallax_prior_deg, 0.0, 30.0, "deg")
         _in("min_rotation_residual_px", self.min_rotation_residual_px, 0.0, 50.0, "px")
         _in("rotation_residual_ratio", self.rotation_residual_ratio, 1.0, 100.0)
         _in("min_tracked", self.min_tracked, 8, 100000)

@@ -5,7 +5,9 @@
 - `init2` candidate: `Initialiser` builds the map from keyframes 1 and 2 with the baseline the candidate's pose
   carries (|t| of its `T_map_cam`: the filter's displacement in the map frame, or the configured 10 cm); when that
   move climbed (the control's maneuver goes 10 cm right and 15 cm up), the scale comes from the altitude change
-  alone — the altimeter is precise, the navdata velocities behind the sideways part drift. The snapshot's `event`
+  alone — the altimeter is precise, the navdata velocities behind the sideways part drift. The direction of that
+  move (in keyframe 1's camera frame) is the initialiser's motion prior: an image solution far from it is rejected
+  (a plane's second homography solution, a far scene's ill-determined direction). The snapshot's `event`
   is "init", or "init_failed" with the reason (nothing is
   kept, the next `init1` starts over). The map's keyframe ids are the tracker's candidate ids.
 - other candidates: `Mapper.add_keyframe` (re-find points, new points by epipolar search, local bundle adjustment).
@@ -118,8 +120,12 @@ class MapperCore:
                 return self._update(c.t_sample_ns, "init_failed", "second keyframe without a first: start over")
             delta = pose_matrix(c.T_map_cam)[:3, 3]  # the move between the keyframes, map frame [m]
             baseline = float(np.linalg.norm(delta))
-            res = self.initialiser.finish(image, self.camera, baseline, frame_number=c.frame_number,
-                                          t_sample_ns=c.t_sample_ns)  # fmt: skip
+            # The filter's direction of that move, in keyframe 1's camera frame: the initialiser rejects (or
+            # re-chooses) an image solution more than InitConfig.max_prior_angle_deg away from it.
+            R_world_cam1 = pose_matrix(first.T_map_cam)[:3, :3]
+            prior = R_world_cam1.T @ delta / baseline if baseline > 0 else None
+            res = self.initialiser.finish(image, self.camera, baseline, motion_prior_cam1=prior,
+                                          frame_number=c.frame_number, t_sample_ns=c.t_sample_ns)  # fmt: skip
             self.initialiser.reset()
             if not res.ok or res.map is None:
                 self.stats.init_failures += 1

@@ -1,5 +1,7 @@
-"""Map initialisation (services/vision/init.py) on rendered college-room frames with exact ground truth: the
-paper's 10 cm sideways move gives a metric, accurate map; a pure rotation or a too-small move fails with a reason."""
+"""Map initialisation (services/vision/init.py) on rendered frames with exact ground truth: the paper's 10 cm
+sideways move gives a metric, accurate map in college-room; a pure rotation or a too-small move fails with a reason;
+a plane (bare-wall, a textured wall) is initialised from the homography, the motion prior picks its solution and
+rejects a contradicting one; the gymnasium at the standard move fails, telling the operator to move farther."""
 
 from __future__ import annotations
 
@@ -9,7 +11,7 @@ import numpy as np
 import pytest
 
 from services.sim.renderer import Renderer
-from services.sim.scene import load_scene
+from services.sim.scene import load_scene, parse_scene
 from services.vision.camera import FovCamera
 from services.vision.init import Initialiser, InitResult
 from services.vision.map import Map
@@ -163,3 +165,124 @@ def test_input_checks(world):
         ini.finish(world["img2"], CAMERA, -0.1)
     with pytest.raises(ValueError):
         InitConfig(min_points=0)
+
+
+# --- planes, far scenes and the motion prior ---------------------------------------------------------------------
+
+
+def _right_up_pair(scene, seed: int, right_m: float = 0.10, up_m: float = 0.15):
+    """Keyframe 1 at the take-off pose, keyframe 2 `right_m` to the camera's right and `up_m` up (the control's init
+    maneuver); returns the images, keyframe 1's pose, the true move (map frame = world frame here: start yaw 0,
+    origin at keyframe 1) and the prior (its direction in keyframe 1's camera frame)."""
+    r = Renderer(scene, CAMERA)
+    T1 = scene.takeoff_camera_pose()
+    T2 = T1.copy()
+    T2[:3, 3] += right_m * T1[:3, 0] + np.array([0.0, 0.0, up_m])
+    delta = T2[:3, 3] - T1[:3, 3]
+    prior = T1[:3, :3].T @ delta / np.linalg.norm(delta)
+    return _render(r, T1, seed), _render(r, T2, seed + 1), T1, delta, prior
+
+
+def _init(img1, img2, T1, delta, prior, config: InitConfig | None = None) -> InitResult:
+    ini = Initialiser(config)
+    ini.start(img1, CAMERA, T1[:3, :3])
+    return ini.finish(img2, CAMERA, float(np.linalg.norm(delta)), motion_prior_cam1=prior)
+
+
+def _kf2_error(res: InitResult, delta: np.ndarray) -> tuple[float, float]:
+    """Keyframe 2's position error [m] and direction error [deg] in the map frame."""
+    assert res.map is not None
+    c2 = res.map.keyframes[1].centre
+    ang = math.degrees(math.acos(np.clip(c2 @ delta / (np.linalg.norm(c2) * np.linalg.norm(delta)), -1.0, 1.0)))
+    return float(np.linalg.norm(c2 - delta)), ang
+
+
+@pytest.mark.parametrize("seed", [1, 21])
+def test_bare_wall_initialises_from_the_homography(seed):
+    """The plain wall with the radiator: a plane (the essential matrix's degenerate case) with repeated fins (LK
+    locks one fin off). Before: 'ok' with 196 points and keyframe 2 18 cm off. Now: the fin tracks are dropped as
+    ambiguous, the homography is chosen and keyframe 2 sits within 2 cm of the truth."""
+    img1, img2, T1, delta, prior = _right_up_pair(load_scene("bare-wall"), seed)
+    res = _init(img1, img2, T1, delta, prior)
+    assert res.ok, res.reason
+    err, ang = _kf2_error(res, delta)
+    print(f"\nbare-wall: {res.model} (R_H {res.homography_ratio:.2f}), {res.n_points} points, {res.n_ambiguous} "
+          f"ambiguous tracks dropped, keyframe 2 off by {err * 100:.1f} cm / {ang:.1f} deg")  # fmt: skip
+    assert res.model == "homography"
+    assert res.n_ambiguous > 30  # the radiator's fins
+    assert err < 0.02 and res.n_points >= 100
+
+
+def _textured_wall():
+    """One textured wall 2 m ahead filling the view: a pure plane with plenty of texture."""
+    return parse_scene(
+        {
+            "scene": {"name": "textured-wall"},
+            "plane": [
+                {"name": "wall", "center_m": [2.0, 0.0, 1.0], "size_m": [8.0, 4.0], "yaw_rad": math.pi,
+                 "texture": {"name": "astronaut", "repeat_m": 2.0}},
+            ],
+        }
+    )  # fmt: skip
+
+
+def test_a_textured_plane_picks_the_homography_and_the_prior_picks_its_solution():
+    """A plane leaves two motions that explain the images equally (the homography's twofold ambiguity; the
+    essential matrix fits both): the homography is chosen by ORB-SLAM's score ratio, and the prior decides between
+    its solutions; without a prior the init either refuses (naming the ambiguity) or must be right."""
+    img1, img2, T1, delta, prior = _right_up_pair(_textured_wall(), 5)
+    res = _init(img1, img2, T1, delta, prior)
+    assert res.ok, res.reason
+    err, ang = _kf2_error(res, delta)
+    print(f"\ntextured wall: {res.model} (R_H {res.homography_ratio:.2f}), {res.n_points} points, keyframe 2 off by "
+          f"{err * 100:.1f} cm / {ang:.1f} deg")  # fmt: skip
+    assert res.model == "homography" and res.homography_ratio > InitConfig().homography_ratio
+    assert err < 0.02
+    no_prior = _init(img1, img2, T1, delta, None)
+    if no_prior.ok:
+        assert _kf2_error(no_prior, delta)[0] < 0.02
+    else:
+        assert "planar" in no_prior.reason and "prior" in no_prior.reason, no_prior.reason
+
+
+def test_a_contradicting_prior_fails_an_otherwise_fine_init(world):
+    """College-room, 10 cm to the right: with the right prior it initialises; with a prior pointing left it fails,
+    and the reason names the prior."""
+    right = world["T1"][:3, :3].T @ world["T1"][:3, 0]  # the camera's +x: (1, 0, 0)
+    ini = Initialiser()
+    ini.start(world["img1"], CAMERA, world["T1"][:3, :3])
+    ok = ini.finish(world["img2"], CAMERA, BASELINE_M, motion_prior_cam1=right)
+    assert ok.ok and ok.model == "essential" and ok.prior_angle_deg < 10.0, ok.reason
+    ini.start(world["img1"], CAMERA, world["T1"][:3, :3])
+    res = ini.finish(world["img2"], CAMERA, BASELINE_M, motion_prior_cam1=-right)
+    assert not res.ok and res.map is None
+    assert "prior" in res.reason, res.reason
+    with pytest.raises(ValueError):
+        ini.finish(world["img2"], CAMERA, BASELINE_M, motion_prior_cam1=[0.0, 0.0, 0.0])
+
+
+@pytest.mark.parametrize("seed", [1, 11, 31])
+def test_gymnasium_at_the_standard_move_is_right_or_says_move_farther(seed):
+    """The 36 x 20 x 8 m hall at 10 cm right + 15 cm up (18 cm): without the prior it gave 'forward'. Measured
+    over 20 noise seeds: none initialises — 12 contradict the prior, 5 agree with it (then 4.7-12.5 deg off) but the
+    tracks fix the direction only to +-1.6-2.9 deg (1 sigma), 3 look like a pure rotation; every reason tells the
+    operator to move farther. Should one ever succeed, its direction must be within 10 deg."""
+    img1, img2, T1, delta, prior = _right_up_pair(load_scene("gymnasium"), seed)
+    res = _init(img1, img2, T1, delta, prior)
+    print(f"\ngymnasium seed {seed}: ok {res.ok} model {res.model} R_H {res.homography_ratio:.2f} "
+          f"{res.n_tracked} tracks ({res.n_ambiguous} ambiguous): {res.reason}")  # fmt: skip
+    if res.ok:
+        assert _kf2_error(res, delta)[1] < 10.0
+    else:
+        assert res.map is None and "farther" in res.reason, res.reason
+
+
+def test_prior_and_model_config_checks():
+    with pytest.raises(ValueError):
+        InitConfig(max_prior_angle_deg=0.0)
+    with pytest.raises(ValueError):
+        InitConfig(max_prior_angle_deg=120.0)
+    with pytest.raises(ValueError):
+        InitConfig(homography_ratio=1.5)
+    with pytest.raises(ValueError):
+        InitConfig(ambiguity_radius_px=4.0, ambiguity_exclusion_px=8.0)
