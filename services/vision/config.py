@@ -17,6 +17,11 @@ class TrackerConfig:
     # --- image features ---------------------------------------------------------------------------------------------
     pyramid_levels: int = 4  # [levels] PTAM: 4
     fast_threshold: int = 12  # [grey levels] FAST-9 threshold, every level
+    # [grey levels] a texture-poor view (fewer than `poor_scene_corners` level-0 corners at `fast_threshold`, e.g.
+    # the bare wall: 46) is detected at this lower threshold instead, in frames and keyframes alike (features.py
+    # `scene_fast_threshold`), so the map is made of corners the tracker finds again.
+    fast_threshold_poor: int = 6
+    poor_scene_corners: int = 250  # [corners] see fast_threshold_poor
     fast_border_px: int = 6  # [level px] corners nearer the edge are dropped (the 8x8 patch + sub-pixel room)
     # --- projection / visibility ------------------------------------------------------------------------------------
     visibility_margin_px: float = 8.0  # [level-0 px] projected points must be this far inside the image
@@ -70,6 +75,10 @@ class TrackerConfig:
 
         check("pyramid_levels", 1, 6)
         check("fast_threshold", 1, 120)
+        check("fast_threshold_poor", 1, 120)
+        check("poor_scene_corners", 0, 100_000)
+        if self.fast_threshold_poor > self.fast_threshold:
+            raise ValueError("TrackerConfig.fast_threshold_poor must not exceed fast_threshold")
         check("fast_border_px", 5, 32)
         check("visibility_margin_px", 0.0, 100.0)
         check("max_view_angle_deg", 1.0, 89.0)

@@ -120,3 +120,23 @@ def _grid_select(uv: FloatArray, score: FloatArray, n: int, grid_px: int, w: int
     rest = order[rank >= per_cell]
     rest = rest[np.argsort(-score[rest])[: n - len(first)]]
     return np.asarray(np.concatenate([first, rest]), dtype=np.int64)
+
+
+def scene_fast_threshold(
+    level0: Image, threshold: int, poor_threshold: int, poor_below: int, border_px: int = 8
+) -> int:
+    """The FAST threshold for a view: `threshold`, or `poor_threshold` when fewer than `poor_below` corners pass it
+    on level 0 (a texture-poor scene). Tracker frames and keyframes use the same rule, so a map made in a poor scene
+    consists of corners the tracker detects again."""
+    if poor_threshold >= threshold or poor_below <= 0:
+        return threshold
+    det = cv2.FastFeatureDetector_create(  # type: ignore[attr-defined]
+        int(threshold), True, cv2.FAST_FEATURE_DETECTOR_TYPE_9_16
+    )
+    h, w = level0.shape
+    n = sum(
+        1
+        for kp in det.detect(level0, None)
+        if border_px <= kp.pt[0] < w - border_px and border_px <= kp.pt[1] < h - border_px
+    )
+    return threshold if n >= poor_below else poor_threshold

@@ -49,7 +49,7 @@ import numpy.typing as npt
 
 from services.vision.bundle import BundleResult, global_bundle_adjust, unproject_with_scale
 from services.vision.epipolar import parallax_deg, reprojection_px, triangulate
-from services.vision.features import Corners, build_pyramid, detect_fast, half_sample
+from services.vision.features import Corners, build_pyramid, detect_fast, half_sample, scene_fast_threshold
 from services.vision.map import Camera, Keyframe, Map
 from services.vision.mapper_config import BundleConfig, InitConfig
 from services.vision.se3 import exp_so3, hat, inverse, make_pose
@@ -755,7 +755,10 @@ class Initialiser:
         if cfg.strong_corner_radius_px > 0:
             # Every trail point shaped the geometry above; only those the tracker can find again stay in the map.
             pts = list(m.points.values())
-            strong = near_corners(np.array([p.source_uv for p in pts]).reshape(-1, 2), k1.corners[0].uv,
+            thr = scene_fast_threshold(k1.pyramid[0], cfg.fast_threshold, cfg.fast_threshold_poor,
+                                       cfg.poor_scene_corners)  # fmt: skip
+            findable = detect_fast(k1.pyramid[0], thr, border_px=8).uv
+            strong = near_corners(np.array([p.source_uv for p in pts]).reshape(-1, 2), findable,
                                   cfg.strong_corner_radius_px)  # fmt: skip
             if int(strong.sum()) >= cfg.min_points:
                 for p, ok in zip(pts, strong, strict=True):

@@ -67,6 +67,10 @@ class InitConfig:
     # FAST corners at that threshold, so a point made at a weak trail corner would never be found again (measured:
     # ~70 of 350 searched points found, quality "poor" although the pose was right to 2 mm); 0 keeps every point.
     strong_corner_radius_px: float = 1.5
+    # [grey levels], [corners]: the tracker's rule for texture-poor views (TrackerConfig.fast_threshold_poor):
+    # below `poor_scene_corners` corners at `fast_threshold`, the findable corners are those at this threshold.
+    fast_threshold_poor: int = 6
+    poor_scene_corners: int = 250
     max_corners: int = 2000  # corners of keyframe 1 tracked into keyframe 2 (grid-spread best Shi-Tomasi)
     keyframe_corners_per_level: int = 1500  # FAST corners kept per pyramid level of a keyframe (for the mapper)
     lk_window_px: int = 21  # [px] Lucas-Kanade window side
@@ -124,6 +128,8 @@ class InitConfig:
         _in("fast_threshold", self.fast_threshold, 1, 200, "grey levels")
         _in("track_fast_threshold", self.track_fast_threshold, 1, 200, "grey levels")
         _in("strong_corner_radius_px", self.strong_corner_radius_px, 0.0, 10.0, "px")
+        _in("fast_threshold_poor", self.fast_threshold_poor, 1, 200, "grey levels")
+        _in("poor_scene_corners", self.poor_scene_corners, 0, 100_000, "corners")
         _in("max_corners", self.max_corners, 10, 20000)
         _in("keyframe_corners_per_level", self.keyframe_corners_per_level, 10, 20000)
         _in("lk_window_px", self.lk_window_px, 5, 101, "px")

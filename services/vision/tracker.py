@@ -50,7 +50,7 @@ import numpy as np
 import numpy.typing as npt
 
 from services.vision.config import TrackerConfig
-from services.vision.features import Corners, build_pyramid, detect_fast
+from services.vision.features import Corners, build_pyramid, detect_fast, scene_fast_threshold
 from services.vision.map import Camera, Keyframe, Map
 from services.vision.patch import MatchArrays, PointCache, find_points_arrays, make_point_cache, prepare_target
 from services.vision.pose import PoseResult, estimate_pose, level_sigma_px
@@ -157,7 +157,8 @@ def make_keyframe(
         if isinstance(image_or_pyramid, np.ndarray)
         else list(image_or_pyramid)
     )
-    corners = [detect_fast(im, cfg.fast_threshold, max_corners=cfg.keyframe_max_corners[i]) for i, im in enumerate(pyr)]
+    thr = scene_fast_threshold(pyr[0], cfg.fast_threshold, cfg.fast_threshold_poor, cfg.poor_scene_corners)
+    corners = [detect_fast(im, thr, max_corners=cfg.keyframe_max_corners[i]) for i, im in enumerate(pyr)]
     return Keyframe(
         id=keyframe_id,
         T_world_cam=np.asarray(T_world_cam, dtype=np.float64).copy(),
@@ -311,6 +312,8 @@ class Tracker:
         timings: dict[str, float] = {}
         pyr = build_pyramid(image, cfg.pyramid_levels)
         corners = detect_corners(pyr, cfg.fast_threshold, cfg.fast_border_px)
+        if len(corners[0].uv) < cfg.poor_scene_corners and cfg.fast_threshold_poor < cfg.fast_threshold:
+            corners = detect_corners(pyr, cfg.fast_threshold_poor, cfg.fast_border_px)  # a texture-poor view
         t1 = time.perf_counter()
         timings["pyramid_fast"] = (t1 - t0) * 1e3
 
