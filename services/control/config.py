@@ -102,9 +102,17 @@ class ModelConfig:
     """[s] 0.005–1. Yaw rate follows its reference with this lag. [tum] 1/c5 = 0.04 s."""
     loop_delay_s: float = 0.2
     """[s] 0–1. Measurement → actuation delay without prediction: video ~0.135 s + commands ~0.06 s. [anchor]
-    [paper] (the paper's 0.2 s prediction horizon covers it)."""
-    prediction_horizon_s: float = 0.2
-    """[s] 0–1. How far ahead fusion predicts (FusionState.predicted). [paper] 0.2 s."""
+    [paper]."""
+    command_delay_s: float = 0.07
+    """[s] 0–1. What fusion's prediction must still cover: fusion compensates the measurement delays itself (each
+    sample is fused at its sample time, the state propagated to now through the commands in force), so a command
+    computed now acts after its own way to the motors: 60 ms [anchor] (the simulator's command latency) + state →
+    command → PCMD datagram ~5 ms (`dronestab eval hold` measures 2–3 ms) + the physics' 5 ms sampling. [tuned]"""
+    prediction_horizon_s: float = 0.08
+    """[s] 0–1. How far ahead fusion predicts (FusionState.predicted; must match FusionConfig.prediction_horizon_s).
+    [tuned] the command delay plus ~10 ms: the paper's 0.2 s covered the measurement delay too, which fusion already
+    compensates, and predicting 0.13 s past the command's action only added the prediction's error (the velocity,
+    ~20 mm/s, enters through Kd): in the simulator 0.08 s held 8 % closer than 0.2 s (same seeds, same gains)."""
 
     def __post_init__(self) -> None:
         _check_fields(
@@ -118,6 +126,7 @@ class ModelConfig:
                 "vz_time_constant_s": (0.05, 5.0),
                 "yaw_rate_time_constant_s": (0.005, 1.0),
                 "loop_delay_s": (0.0, 1.0),
+                "command_delay_s": (0.0, 1.0),
                 "prediction_horizon_s": (0.0, 1.0),
             },
         )
@@ -267,15 +276,16 @@ class LandConfig:
 
 
 def _xy_gains() -> PidGains:
-    # [tuned] with `dronestab tune` at the configured delays: with the 0.2 s prediction the residual loop delay is
-    # half a 30 Hz control period (16.7 ms): phase margin 48.7°, gain margin 21.9 dB, back from a step within 10 %
-    # in 2.0 s and 2 % in 3.2 s, no overshoot; 44.8° even if the prediction leaves 33 ms. At the 50 Hz rate (10 ms):
-    # 50.2°, 26.3 dB. In the simulator a PD holds within ~2 cm RMS on a perfect state (turbulence 0.05 m/s² and
-    # the 0.2° attitude bias: 0.195 m per m/s² steady offset); an integrator (Ki 1–3) or Kp 4–5 gained < 5 mm there
-    # and nothing measurable with fusion in the loop (2026-12 experiments), so the paper's PD stays. The anchor's
-    # robust PD (Kp 1.41, Kd 1.41 per 24° = 2.82 / 2.82 per 12°) keeps only 45.9° (41.3° at 33 ms); Kp −11 %, Kd −22 %
-    # buys 3° of margin for +20 % RMS turbulence error (7.5 vs 6.3 mm at σ_d 0.05 m/s², linear model).
-    return PidGains(kp=2.5, kd=2.2, ki=0.0, i_limit=0.2, out_min=-0.6, out_max=0.6)
+    # [tuned] with `dronestab tune` at the configured delays: the 0.08 s prediction covers the 70 ms command delay,
+    # leaving half a 50 Hz control period (10 ms): phase margin 46.4°, gain margin 26.6 dB, crossover 3.8 rad/s,
+    # back from a step within 10 % in 1.3 s, no overshoot; 41.3° if the prediction left 33 ms. Chosen as the
+    # smallest integral of the squared step error (the return from a push) among the PD gains with ≥ 46° and
+    # ≥ 6 dB: 0.52 s against 0.62 s for the former Kp 2.5 / Kd 2.2 (48.7°). In the simulator (fusion in the loop,
+    # oracle vision, six seeds) 3 % closer than 2.5 / 2.2. The steady push is the disturbance feed-forward's
+    # (ControlConfig.disturbance_feedforward), not an integrator's: Ki 1–3 gained < 5 mm with a perfect state and
+    # nothing measurable with fusion in the loop (2026-12). The anchor's robust PD (Kp 1.41, Kd 1.41 per 24° =
+    # 2.82 / 2.82 per 12°) is slower (its Kd carries more of the ~20 mm/s velocity error of the prediction).
+    return PidGains(kp=3.0, kd=2.0, ki=0.0, i_limit=0.2, out_min=-0.6, out_max=0.6)
 
 
 def _xy_unpredicted_gains() -> PidGains:
@@ -327,6 +337,23 @@ class ControlConfig:
     feedforward: bool = True
     """Goto adds the model's tilt for the reference's acceleration and drag, (a_ref + drag·v_ref)/(g·tilt_max),
     and v_ref/control_vz_max to the vertical output."""
+    disturbance_feedforward: bool = True
+    """Cancel fusion's estimated horizontal disturbance acceleration d (FusionState.disturbance_x/y: turbulence,
+    wind, trim error) with a tilt: u_ff = −atan(gain·d/g)/euler_angle_max per world axis, added to the x/y outputs
+    before they are rotated into the body by yaw. It removes the PD's steady offset (0.195 m per m/s² of constant
+    push) and answers a disturbance before it has moved the drone (the anchor's "only if the predictor also carries
+    a disturbance estimate"). Off while the estimate is too uncertain (`disturbance_ff_max_sigma_m_s2`)."""
+    disturbance_ff_gain: float = 1.0
+    """[-] 0–1.5. Fraction of the estimated disturbance cancelled. [physics] 1: the Kalman mean is the best guess;
+    less only if the estimate were noisier than the disturbance."""
+    disturbance_ff_max_u: float = 0.25
+    """[u] 0–1. The feed-forward's length (the x/y pair as a vector) never exceeds this (3° of tilt at 12° per u,
+    0.51 m/s²: ten times the indoor turbulence, a push by hand is not a disturbance to lean into). [estimate]"""
+    disturbance_ff_max_sigma_m_s2: float = 0.038
+    """[m/s²] 0.001–5. Feed-forward only while both disturbance standard deviations (FusionState.disturbance_var_x/y)
+    are below this: the estimate must have learnt something. [tuned] fusion's prior is 0.04 m/s²
+    (FusionConfig.disturbance_sigma_m_s2), which the variance relaxes back to without measurements; holding on
+    vision it stays at 0.033–0.037 m/s²."""
     model: ModelConfig = field(default_factory=ModelConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     goto: GotoConfig = field(default_factory=GotoConfig)
@@ -334,7 +361,17 @@ class ControlConfig:
     land: LandConfig = field(default_factory=LandConfig)
 
     def __post_init__(self) -> None:
-        _check_fields(self, {"rate_hz": (5.0, 100.0), "command_ttl_ms": (20, 1000), "min_prediction_lead_s": (0, 1)})
+        _check_fields(
+            self,
+            {
+                "rate_hz": (5.0, 100.0),
+                "command_ttl_ms": (20, 1000),
+                "min_prediction_lead_s": (0, 1),
+                "disturbance_ff_gain": (0.0, 1.5),
+                "disturbance_ff_max_u": (0.0, 1.0),
+                "disturbance_ff_max_sigma_m_s2": (0.001, 5.0),
+            },
+        )
         if self.command_ttl_ms < 1000.0 / self.rate_hz:
             raise ControlConfigError(
                 f"ControlConfig.command_ttl_ms {self.command_ttl_ms} is shorter than one control period "

@@ -12,6 +12,13 @@ angles, z as the vertical speed, yaw as the rotation rate. With the project's si
 desired acceleration along body +x (forward) is pitch > 0 (nose down) and along body +y (left) is roll < 0.
 Every output is clamped (the x/y pair as a vector to the tilt limit) and lies in [-1, 1].
 
+Disturbance feed-forward (ControlConfig.disturbance_feedforward): fusion estimates the horizontal acceleration its
+model of the commands does not explain (turbulence, wind, the trim error; FusionState.disturbance_x/y, world frame,
+at the predicted time, with variances). The law adds the tilt that cancels it, −atan(gain·d/g)/euler_angle_max per
+world axis (clamped as a vector to `disturbance_ff_max_u`), to the x/y outputs before the rotation into the body, so a
+steady push leaves no PD offset and a gust is answered before it has moved the drone. It is off while either
+variance is above `disturbance_ff_max_sigma_m_s2`² or absent (0: an older fusion).
+
 When the fusion state carries no real prediction (predicted not ahead of now by `min_prediction_lead_s`), the
 slower `xy_unpredicted` gains fly: the loop then carries the whole measurement delay (tune.py).
 """
@@ -108,13 +115,33 @@ class HoldLaw:
         a = accel + self.cfg.model.speed_drag_1_s * vel
         return math.atan(a / GRAVITY_M_S2) / self._tilt_max
 
-    def compute(self, s: StateVector, t: Target, dt: float) -> LawOutput:
+    def disturbance_ff(self, dx: float, dy: float) -> tuple[float, float]:
+        """[u] World-frame x/y tilt fractions that cancel a disturbance acceleration (dx, dy) [m/s²]:
+        −atan(gain·d/g)/euler_angle_max per axis, the pair clamped as a vector to `disturbance_ff_max_u`."""
+        cfg = self.cfg
+        k = cfg.disturbance_ff_gain
+        fx = -math.atan(k * dx / GRAVITY_M_S2) / self._tilt_max
+        fy = -math.atan(k * dy / GRAVITY_M_S2) / self._tilt_max
+        norm = math.hypot(fx, fy)
+        limit = cfg.disturbance_ff_max_u
+        if not math.isfinite(norm):
+            return 0.0, 0.0
+        if norm > limit:
+            fx, fy = fx * limit / norm, fy * limit / norm
+        return fx, fy
+
+    def compute(
+        self, s: StateVector, t: Target, dt: float, disturbance: tuple[float, float] | None = None
+    ) -> LawOutput:
+        """The outputs for state `s` (the predicted state) towards `t`; `disturbance` [m/s²] (world x, y), if
+        given, is cancelled by a tilt (`disturbance_ff`)."""
         cfg = self.cfg
         ff = cfg.feedforward
         ex, ey, ez = t.x - s.x, t.y - s.y, t.z - s.z
         eyaw = wrap_angle(t.yaw - s.yaw)
-        ux = self.pid_x.update(ex, t.vx - s.vx, dt, self._tilt_ff(t.ax, t.vx) if ff else 0.0)
-        uy = self.pid_y.update(ey, t.vy - s.vy, dt, self._tilt_ff(t.ay, t.vy) if ff else 0.0)
+        dfx, dfy = self.disturbance_ff(*disturbance) if disturbance is not None else (0.0, 0.0)
+        ux = self.pid_x.update(ex, t.vx - s.vx, dt, (self._tilt_ff(t.ax, t.vx) if ff else 0.0) + dfx)
+        uy = self.pid_y.update(ey, t.vy - s.vy, dt, (self._tilt_ff(t.ay, t.vy) if ff else 0.0) + dfy)
         # The pair as a vector: never more tilt than the limit in any direction.
         limit = min(self.pid_x.gains.out_max, -self.pid_x.gains.out_min)
         norm = math.hypot(ux, uy)
@@ -306,10 +333,24 @@ class Controller:
         mode = cur.mode if cur is not None else "idle"
         return TickOutput(self._command(now_ns, hover=True), self._status(mode, reason, now_ns))
 
+    def disturbance(self, state: FusionState) -> tuple[float, float] | None:
+        """[m/s²] The disturbance (world x, y) the hold law should cancel, or None: feed-forward off, no estimate
+        (both variances 0, e.g. an older fusion) or an estimate too uncertain to lean into."""
+        cfg = self.cfg
+        if not cfg.disturbance_feedforward:
+            return None
+        vx, vy = state.disturbance_var_x, state.disturbance_var_y
+        if vx <= 0.0 and vy <= 0.0:
+            return None
+        limit = cfg.disturbance_ff_max_sigma_m_s2**2
+        if not (vx <= limit and vy <= limit):
+            return None
+        return state.disturbance_x, state.disturbance_y
+
     def _fly(self, state: FusionState, out: Fly, dt: float, now_ns: int) -> TickOutput:
         lead_s = (state.t_predicted_ns - now_ns) / NS_PER_S
         self.law.use_prediction_gains(lead_s >= self.cfg.min_prediction_lead_s)
-        law = self.law.compute(state.predicted, out.target, dt)
+        law = self.law.compute(state.predicted, out.target, dt, self.disturbance(state))
         self._commanding = True
         cmd = self._command(now_ns, hover=False, roll=law.roll, pitch=law.pitch, yaw_rate=law.yaw_rate, vz=law.vz)
         cur = self.queue.current

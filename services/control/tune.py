@@ -16,7 +16,8 @@ measurement: y/r = (Kp + Ki/s)·P·D / (1 + L) — the same as the return from a
 
 Delays: without prediction the loop carries the measurement → actuation delay `--delay` (default
 ModelConfig.loop_delay_s = 0.2 s) plus half a control period (the zero-order hold at `rate_hz`); with fusion's
-prediction (ModelConfig.prediction_horizon_s, 0.2 s) only the residual max(delay − horizon, 0) + half a period remains.
+prediction (ModelConfig.prediction_horizon_s, 0.08 s) only the residual max(delay − horizon, 0) + half a period remains,
+the delay being the command's (ModelConfig.command_delay_s, 0.07 s): fusion compensates the measurement delays.
 z (vertical-speed lag 1.25 s, 0.7 m/s per u) and yaw (yaw-rate lag 0.04 s, 100°/s per u) are analysed the same way.
 
 The plot uses matplotlib if importable (python-control depends on it), otherwise OpenCV (the vision service's).
@@ -44,8 +45,10 @@ Array = npt.NDArray[np.float64]
 
 
 def residual_delay_s(model: ModelConfig, rate_hz: float, delay_s: float | None = None) -> float:
-    """[s] Loop delay left with fusion's prediction: max(delay − horizon, 0) + half a control period."""
-    d = model.loop_delay_s if delay_s is None else delay_s
+    """[s] Loop delay left with fusion's prediction: max(delay − horizon, 0) + half a control period, where the
+    delay the prediction must cover is the command's (ModelConfig.command_delay_s: fusion compensates the
+    measurement delays itself) unless `delay_s` gives one."""
+    d = model.command_delay_s if delay_s is None else delay_s
     return max(d - model.prediction_horizon_s, 0.0) + 0.5 / rate_hz
 
 
@@ -408,6 +411,7 @@ def run_tune(
     header = (
         f"model: tilt tau {m.tilt_time_constant_s:.3f} s, drag {m.speed_drag_1_s:.2f} 1/s, "
         f"euler_angle_max {math.degrees(m.euler_angle_max_rad):.1f} deg; loop delay {d * 1000:.0f} ms, "
+        f"command delay {(m.command_delay_s if delay_s is None else delay_s) * 1000:.0f} ms, "
         f"prediction {m.prediction_horizon_s * 1000:.0f} ms, control {cfg.rate_hz:.0f} Hz, Pade order {order}"
     )
     out.write(header + "\n" + table(loops) + "\n")

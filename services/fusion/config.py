@@ -135,7 +135,7 @@ class FusionConfig:
         True,
         (True, False),
         "[anchor] + [tuned]",
-        "carry a horizontal disturbance acceleration (Gauss-Markov) in the state: improves the 0.2 s prediction",
+        "carry a horizontal disturbance acceleration (Gauss-Markov) in the state: improves the prediction",
     )
     disturbance_sigma_m_s2: float = _p(
         0.04,
@@ -309,7 +309,15 @@ class FusionConfig:
         "[px4] delayed horizon",
         "measurements and snapshots kept this long (the latest a pose may be)",
     )
-    prediction_horizon_s: float = _p(0.2, "s", 0.0, 1.0, "[paper] 0.2 s", "`predicted` = state at now + this")
+    prediction_horizon_s: float = _p(
+        0.08,
+        "s",
+        0.0,
+        1.0,
+        "[tuned] the command's delay (60 ms) + state → link ~5 ms + half a 50 Hz period; [paper] 0.2 s",
+        "`predicted` = state at now + this: when a command computed now acts (measurement delays are already "
+        "compensated: every sample is fused at its sample time and the state is propagated to now)",
+    )
     predict_step_max_s: float = _p(0.01, "s", 0.001, 0.05, "[tum] ≤ 10 ms", "longest EKF prediction sub-step")
     output_step_s: float = _p(0.01, "s", 0.001, 0.05, "[estimate]", "step of the output predictor (mean only)")
     publish_rate_hz: float = _p(50.0, "Hz", 30.0, 500.0, "[tum] 30 Hz", "fusion/state publish rate")

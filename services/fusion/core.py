@@ -224,6 +224,7 @@ class FusionCore:
         x = f.x
         xp = predict_mean(x, L.t_ns, t_pred, self.commands, f.params, self._out_step_ns)
         used = L.tracking and L.t_ns - L.last_vision_fused_ns <= self._timeout_ns
+        var_dx, var_dy = self._disturbance_variance(t_pred)
         return FusionState(
             t_sample_ns=L.t_ns,
             state=_state_vector(x),
@@ -235,6 +236,26 @@ class FusionCore:
             map_scale=L.scale,
             yaw_offset=float(x[m.YAW_OFFSET]),
             reset_counter=L.reset_counter,
+            disturbance_x=float(xp[m.DX]),
+            disturbance_y=float(xp[m.DY]),
+            disturbance_var_x=var_dx,
+            disturbance_var_y=var_dy,
+        )
+
+    def _disturbance_variance(self, t_pred_ns: int) -> tuple[float, float]:
+        """[m²/s⁴] Variances of the disturbance states (dx, dy) carried from the filter time to t_pred_ns: the
+        Gauss-Markov process relaxes towards its stationary variance, a²·P + σ²·(1 − a²), a = exp(−Δt/τ).
+        (0, 0) when the filter carries no disturbance states."""
+        f = self.filter
+        tau = f.params.tau_disturbance_s
+        if tau <= 0.0:
+            return 0.0, 0.0
+        dt = max(t_pred_ns - f.logic.t_ns, 0) * 1e-9
+        a2 = math.exp(-2.0 * dt / tau)
+        sig2 = f.noise.gm_sigma2
+        return (
+            float(a2 * f.P[m.DX, m.DX] + (1.0 - a2) * sig2[m.DX]),
+            float(a2 * f.P[m.DY, m.DY] + (1.0 - a2) * sig2[m.DY]),
         )
 
     def status(self) -> dict[str, object]:

@@ -31,9 +31,10 @@ def loops():
 
 def test_delays_from_the_config() -> None:
     cfg = ControlConfig()
-    assert residual_delay_s(cfg.model, cfg.rate_hz) == pytest.approx(0.5 / 50)  # 0.2 s fully predicted
+    # the 70 ms command delay is fully predicted (0.08 s horizon); the measurement delays are fusion's to compensate
+    assert residual_delay_s(cfg.model, cfg.rate_hz) == pytest.approx(0.5 / 50)
     assert full_delay_s(cfg.model, cfg.rate_hz) == pytest.approx(0.2 + 0.5 / 50)
-    assert residual_delay_s(cfg.model, cfg.rate_hz, 0.3) == pytest.approx(0.1 + 0.5 / 50)
+    assert residual_delay_s(cfg.model, cfg.rate_hz, 0.3) == pytest.approx(0.22 + 0.5 / 50)
 
 
 def test_default_gains_keep_45_degrees_of_phase_margin(loops) -> None:

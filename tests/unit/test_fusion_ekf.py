@@ -189,10 +189,18 @@ def test_scripted_flight_tracks_the_truth() -> None:
     assert abs(m.wrap_angle(x[m.YAW] - xt[m.YAW])) < math.radians(0.5)
     st = core.state_at(core.filter_time_ns() + 60 * MS)
     assert st.vision_used and not st.vision_lost
-    assert st.t_predicted_ns == core.filter_time_ns() + 260 * MS
+    assert st.t_predicted_ns == core.filter_time_ns() + 60 * MS + round(core.config.prediction_horizon_s * 1e9)
     xp = sc.truth.get(st.t_predicted_ns)
     if xp is not None:
         assert abs(st.predicted.x - xp[0]) < 0.01 and abs(st.predicted.y - xp[1]) < 0.01
+    # The disturbance estimate (for the controller's feed-forward): the predicted mean of the dx, dy states, its
+    # variance carried to the same time, informed (below the Gauss-Markov prior) but never below the filter's own.
+    x_pred = core.predict(st.t_predicted_ns)
+    assert st.disturbance_x == pytest.approx(x_pred[m.DX]) and st.disturbance_y == pytest.approx(x_pred[m.DY])
+    prior = core.config.disturbance_sigma_m_s2**2
+    P = core.filter.P
+    assert P[m.DX, m.DX] <= st.disturbance_var_x < prior
+    assert P[m.DY, m.DY] <= st.disturbance_var_y < prior
 
 
 def test_yaw_offset_is_estimated_and_a_160_degree_jump_is_handled() -> None:

@@ -125,7 +125,7 @@ def test_every_tunable_has_unit_range_and_source() -> None:
     assert len(rows) == len(FusionConfig.__dataclass_fields__)
     for name, _default, _unit, rng, source, meaning in rows:
         assert source and meaning and rng, name
-    assert FusionConfig().prediction_horizon_s == 0.2
+    assert FusionConfig().prediction_horizon_s == 0.08  # the command delay, not the paper's 0.2 s
     assert FusionConfig().gate_chi2 == pytest.approx(16.81, abs=0.01)  # χ² 99 %, 6 dof
 
 
