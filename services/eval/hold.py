@@ -42,6 +42,7 @@ from schemas import ControlCommand, ControlStatus, FusionState, LinkStatus, Navd
 from schemas.geometry import Vec3
 
 MODES = ("onboard", "navdata", "oracle", "vision")
+VISION_USED_WAIT_S = 5.0  # [s] after the map is made, how long fusion may take to use the visual pose
 HOLD_POINT_WINDOW_S = 2.0  # [s] the hold point is the mean true position over this long before the push
 METRICS = (
     "error_after_m",
@@ -180,6 +181,13 @@ def _fly(opts: HoldOptions, mode: str, seed: int, bus: Bus) -> RunResult:
                 break
         if not init.ok:
             return RunResult(mode, seed, False, f"init (3 attempts): {init.message}")
+        # The map exists; fusion takes the visual pose after a few consistent frames: hold needs that.
+        fusion_latest = bus.subscribe_latest("fusion/state", FusionState)
+        deadline = time.monotonic() + VISION_USED_WAIT_S
+        while time.monotonic() < deadline:
+            st, _ = fusion_latest.wait_newer(fusion_latest.count, timeout=0.5)
+            if st is not None and st.vision_used:
+                break
     if mode != "onboard":
         hold = bus.request("hold", OpsRequest(verb="hold", timeout_s=5.0), timeout_s=6.0)
         if not hold.ok:

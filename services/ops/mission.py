@@ -25,13 +25,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
-from schemas import Navdata, OpsRequest, SimTruth
+from schemas import FusionState, Navdata, OpsRequest, SimTruth
 
 MISSIONS = ("hold-push", "hover")
 WAIT_SERVICES_S = 60.0  # [s] how long to wait for the needed services' liveliness
 CLIMB_S = 2.0  # [s] after the take-off reply, the firmware's climb settles
 SETTLE_S = 4.0  # [s] hold before the push
 INIT_ATTEMPTS = 3  # map initialisations tried before the mission gives up
+VISION_USED_WAIT_S = 5.0  # [s] after the map is made, how long fusion may take to use the visual pose
 
 
 @dataclass
@@ -107,6 +108,13 @@ def run_mission(bus: Any, opts: MissionOptions, out: TextIO) -> MissionResult:
                     if attempt == INIT_ATTEMPTS:
                         raise
                     say(f"map initialisation failed: retrying ({attempt + 1}/{INIT_ATTEMPTS})")
+            # The map exists; fusion takes the visual pose after a few consistent frames, and hold needs that.
+            fusion = bus.subscribe_latest("fusion/state", FusionState)
+            deadline = time.monotonic() + VISION_USED_WAIT_S
+            while time.monotonic() < deadline:
+                st, _ = fusion.wait_newer(fusion.count, timeout=0.5)
+                if st is not None and st.vision_used:
+                    break
         request("hold", 5.0)
         if opts.name == "hold-push":
             time.sleep(SETTLE_S)
