@@ -7,7 +7,7 @@ strictly and `bus list`/`schemas export` know every message.
 from __future__ import annotations
 
 import re
-from typing import Final
+from typing import Final, get_args
 
 from schemas.base import Message
 from schemas.control_command import ControlCommand
@@ -17,7 +17,7 @@ from schemas.keyframe import KeyframeCandidate
 from schemas.link_status import LinkStatus
 from schemas.map_update import MapUpdate
 from schemas.navdata import Navdata
-from schemas.ops import OpsReply, OpsRequest
+from schemas.ops import OpsReply, OpsRequest, OpsVerb
 from schemas.sim_truth import SimTruth
 from schemas.video import VideoFrame
 from schemas.vision_pose import VisionPose
@@ -49,20 +49,7 @@ TOPICS: Final[dict[str, type[Message]]] = {
     SIM_TRUTH: SimTruth,
 }
 
-OPS_VERBS: Final = (
-    "takeoff",
-    "land",
-    "emergency",
-    "trim",
-    "calibrate_magneto",
-    "init",
-    "keyframe",
-    "hold",
-    "goto",
-    "push",
-    "camera",
-    "status",
-)
+OPS_VERBS: Final[tuple[OpsVerb, ...]] = get_args(OpsVerb)  # the verbs of `ops/<verb>`, in order
 
 ALL_MESSAGE_TYPES: Final[tuple[type[Message], ...]] = (*TOPICS.values(), OpsRequest, OpsReply)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import datetime
 import importlib.metadata
 import os
 import platform
@@ -67,4 +68,15 @@ def machine_info() -> dict[str, Any]:
         "python_implementation": platform.python_implementation(),
         "ffmpeg": getattr(av, "ffmpeg_version_info", None),
         "packages": packages,
+    }
+
+
+def result_header(benchmark: str, quick: bool) -> dict[str, Any]:
+    """The first fields of a benchmark's result: its name, the UTC date, quick or not, the machine and the git state."""
+    return {
+        "benchmark": benchmark,
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "quick": quick,
+        "machine": machine_info(),
+        "git": git_info(),
     }

@@ -15,7 +15,6 @@ Measures (medians and p90 over repetitions, in one run):
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import time
 from collections.abc import Sequence
@@ -24,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from dronestab.bench.common import git_info, machine_info, stats
+from dronestab.bench.common import result_header, stats
 from services.link import navdata as nd
 from services.sim import bench_render
 from services.sim.drone import SimDrone
@@ -93,13 +92,7 @@ def bench_physics(steps: int) -> dict[str, Any]:
 
 def run(out_json: Path | None, quick: bool = False) -> dict[str, Any]:
     t0 = time.monotonic()
-    result: dict[str, Any] = {
-        "benchmark": "sim",
-        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "quick": quick,
-        "machine": machine_info(),
-        "git": git_info(),
-    }
+    result: dict[str, Any] = result_header("sim", quick)
     result["render"] = bench_render.run(quick)
     result["render_encode"] = bench_render_encode(20 if quick else 60)
     result["physics"] = bench_physics(2000 if quick else 20000)

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import datetime
 import gzip
 import hashlib
 import inspect
@@ -51,13 +50,14 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from dronestab.bench.common import REPO_ROOT, git_info, machine_info, stats
+from dronestab.bench.common import REPO_ROOT, result_header, stats
 from dronestab.rotations import rotation_world_body
 from services.vision.camera import R_BODY_CAM_ARDRONE2, FovCamera
 from services.vision.config import TrackerConfig
 from services.vision.features import build_pyramid
-from services.vision.map import Keyframe, Map
-from services.vision.se3 import exp_se3, exp_so3, log_so3, make_pose, transform
+from services.vision.map import Map
+from services.vision.se3 import log_so3, make_pose
+from services.vision.synthetic import ba_problem
 from services.vision.tracker import detect_corners
 
 FloatArray = npt.NDArray[np.float64]
@@ -206,44 +206,16 @@ def load_sequence(spec: SequenceSpec, cache_dir: Path) -> dict[str, Any]:
 
 def truth_map(seq: dict[str, Any], config: TrackerConfig, half_window_px: int = 3) -> Map:
     """A ground-truth map at frame 0: one fixed keyframe (`make_keyframe`: FAST corners at every level) and a point
-    at each corner with an exact position and patch normal from the clean render's inverse depth (a plane fit over a
-    7x7 window; corners on depth edges are skipped). Stands in for a grown PTAM map (points at all four levels, so
-    the coarse stage runs), which the two-keyframe initialisation alone does not give."""
-    from services.vision.features import level_to_zero
+    at each corner with an exact position and patch normal from the clean render's inverse depth
+    (`services.vision.synthetic.truth_map`). Stands in for a grown PTAM map (points at all four levels, so the
+    coarse stage runs), which the two-keyframe initialisation alone does not give."""
+    from services.vision import synthetic
     from services.vision.tracker import make_keyframe
 
     T = np.asarray(seq["poses"][0], dtype=np.float64)
     kf = make_keyframe(np.ascontiguousarray(seq["images"][0]), T, CAMERA, keyframe_id=0, config=config)
     kf.fixed = True
-    m = Map()
-    m.add_keyframe(kf)
-    inv_depth = np.asarray(seq["inv_depth0"], dtype=np.float64)
-    h, w = inv_depth.shape
-    hw = half_window_px
-    uu, vv = np.meshgrid(np.arange(-hw, hw + 1), np.arange(-hw, hw + 1))
-    for level, c in enumerate(kf.corners):
-        for uv_l in c.uv:
-            uv0 = level_to_zero(uv_l, level)
-            x0, y0 = round(float(uv0[0])), round(float(uv0[1]))
-            if x0 - hw < 0 or y0 - hw < 0 or x0 + hw >= w or y0 + hw >= h:
-                continue
-            win = inv_depth[y0 - hw : y0 + hw + 1, x0 - hw : x0 + hw + 1]
-            if np.any(win <= 0):
-                continue
-            xy = CAMERA.unproject(np.stack([(uu + x0).ravel(), (vv + y0).ravel()], axis=1))
-            z = 1.0 / win.ravel()
-            P = np.c_[xy * z[:, None], z]
-            centre = P.mean(axis=0)
-            _, sv, vt = np.linalg.svd(P - centre)
-            if sv[2] > 0.02 * sv[1]:  # not one plane: a depth edge
-                continue
-            n = vt[2]
-            ray = np.r_[CAMERA.unproject(uv0[None])[0], 1.0]
-            p_cam = ray * (n @ centre) / (n @ ray)
-            if n @ p_cam > 0:
-                n = -n
-            m.add_point(T[:3, :3] @ p_cam + T[:3, 3], 0, level, uv0, T[:3, :3] @ n)
-    return m
+    return synthetic.truth_map(kf, seq["inv_depth0"], half_window_px)
 
 
 def run_truth_map(seq: dict[str, Any], spec: SequenceSpec, config: TrackerConfig) -> dict[str, Any]:
@@ -444,49 +416,10 @@ def bench_baselines(images: npt.NDArray[np.uint8], config: TrackerConfig, n: int
 # --- bundle adjustment ------------------------------------------------------------------------------------------------
 
 
-def synthetic_ba_map(n_kf: int = 5, n_points: int = 1000, noise_px: float = 0.5, seed: int = 0) -> Map:
-    """Keyframes 10 cm apart sideways looking into a 2-4.5 m deep volume, every point measured (0.5 px noise) in
-    every keyframe that sees it; then every pose but keyframe 0 (fixed) and keyframe 1's distance from it (the scale
-    gauge) and every point perturbed (1 cm / 0.5 deg / 2 cm). As tests/unit/test_vision_bundle.py."""
-    rng = np.random.default_rng(seed)
-    m = Map()
-    for i in range(n_kf):
-        R = exp_so3(rng.normal(0.0, 0.02, 3)) @ R_BODY_CAM_ARDRONE2
-        c = np.array([0.03 * rng.normal(), -0.1 * i, 0.9 + 0.03 * rng.normal()])
-        m.add_keyframe(Keyframe(i, make_pose(R, c), CAMERA, pyramid=[], fixed=(i == 0)))
-    n = 0
-    while n < n_points:
-        p = np.array([rng.uniform(2.0, 4.5), rng.uniform(-2.0, 2.0), rng.uniform(-0.3, 2.2)])
-        obs = {}
-        for k, kf in m.keyframes.items():
-            uv, valid = CAMERA.project_valid(transform(kf.T_cam_world, p))
-            if valid[0] and CAMERA.in_image(uv, 4.0)[0]:
-                obs[k] = uv[0] + rng.normal(0.0, noise_px, 2)
-        if len(obs) < 2:
-            continue
-        src = min(obs)
-        mp = m.add_point(p, src, 0, obs[src])
-        mp.observations = obs
-        n += 1
-    c0 = m.keyframes[0].centre
-    for k, kf in m.keyframes.items():
-        if kf.fixed:
-            continue
-        xi = np.r_[rng.normal(0.0, 0.01 / np.sqrt(3), 3), np.radians(rng.normal(0.0, 0.5 / np.sqrt(3), 3))]
-        d0 = np.linalg.norm(kf.centre - c0)
-        kf.T_world_cam = kf.T_world_cam @ exp_se3(xi)
-        if k == 1:
-            off = kf.centre - c0
-            kf.T_world_cam[:3, 3] = c0 + off / np.linalg.norm(off) * d0
-    for mp in m.points.values():
-        mp.p_world = mp.p_world + rng.normal(0.0, 0.02 / np.sqrt(3), 3)
-    return m
-
-
 def bench_bundle(repeats: int) -> dict[str, Any]:
     from services.vision.bundle import global_bundle_adjust, local_bundle_adjust
 
-    base = synthetic_ba_map()
+    base = ba_problem()  # 5 keyframes x 1000 points, 0.5 px noise, perturbed by 1 cm / 0.5 deg / 2 cm
     out: dict[str, Any] = {}
     for name, fn in (("local", lambda m: local_bundle_adjust(m, 4)), ("global", global_bundle_adjust)):
         ms, res = [], None
@@ -594,11 +527,7 @@ def run(
     spec = SequenceSpec(frames=frames)
     cfg = config or TrackerConfig()
     result: dict[str, Any] = {
-        "benchmark": "vision",
-        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "quick": quick,
-        "machine": machine_info(),
-        "git": git_info(),
+        **result_header("vision", quick),
         "targets": TARGETS,
         "mapper_in_process": "synchronous: keyframe candidates and one idle step (global BA) between two frames",
     }

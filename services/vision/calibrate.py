@@ -503,6 +503,16 @@ def _print_residual_map(
         )
 
 
+def _print_model(
+    title: str, result: CalibrationResult, det: Detections, show_residuals: bool, out: TextIO, parameters: str
+) -> None:
+    """One fitted model's report: per-view errors, its parameters (one line) and, if asked, the residual map."""
+    _print_per_view(title, result, det.paths, out)
+    print(f"  {parameters}", file=out)
+    if show_residuals:
+        _print_residual_map(title, result, det.corners, det.size, out)
+
+
 def run(
     images: Sequence[str | Path],
     board_text: str,
@@ -545,28 +555,18 @@ def run(
         radtan = calibrate_radtan(det.corners, board, det.size)
         cam = radtan.camera
         assert isinstance(cam, PinholeRadTanCamera)
-        _print_per_view("pinhole radial-tangential", radtan, det.paths, out)
-        print(
-            f"  fx {cam.fx:.3f} fy {cam.fy:.3f} cx {cam.cx:.3f} cy {cam.cy:.3f} px (pixel-centre convention); "
-            f"k1 {cam.k1:.6f} k2 {cam.k2:.6f} p1 {cam.p1:.6f} p2 {cam.p2:.6f}",
-            file=out,
-        )
-        if show_residuals:
-            _print_residual_map("pinhole radial-tangential", radtan, det.corners, det.size, out)
+        _print_model("pinhole radial-tangential", radtan, det, show_residuals, out,
+                     f"fx {cam.fx:.3f} fy {cam.fy:.3f} cx {cam.cx:.3f} cy {cam.cy:.3f} px (pixel-centre convention); "
+                     f"k1 {cam.k1:.6f} k2 {cam.k2:.6f} p1 {cam.p1:.6f} p2 {cam.p2:.6f}")  # fmt: skip
         fov: CalibrationResult | None = None
         if model == "fov":
             fov = fit_fov(det.corners, board, radtan)
             fcam = fov.camera
             assert isinstance(fcam, FovCamera)
-            _print_per_view("FOV (PTAM ATAN)", fov, det.paths, out)
             n = fov_normalised(fcam)
-            print(
-                f"  fx {fcam.fx:.3f} fy {fcam.fy:.3f} cx {fcam.cx:.3f} cy {fcam.cy:.3f} px, omega {fcam.omega:.6f} "
-                f"rad; PTAM normalised {' '.join(f'{v:.6f}' for v in n)}",
-                file=out,
-            )
-            if show_residuals:
-                _print_residual_map("FOV (PTAM ATAN)", fov, det.corners, det.size, out)
+            _print_model("FOV (PTAM ATAN)", fov, det, show_residuals, out,
+                         f"fx {fcam.fx:.3f} fy {fcam.fy:.3f} cx {fcam.cx:.3f} cy {fcam.cy:.3f} px, omega "
+                         f"{fcam.omega:.6f} rad; PTAM normalised {' '.join(f'{v:.6f}' for v in n)}")  # fmt: skip
         if radtan.rms_px > 1.0:
             print(f"warning: RMS {radtan.rms_px:.3f} px is high; check for blurred or mis-detected boards", file=err)
         limit = max(3.0 * float(np.median(radtan.per_view_rms_px)), 0.5)

@@ -50,7 +50,7 @@ import numpy.typing as npt
 from services.vision.bundle import BundleResult, global_bundle_adjust, unproject_with_scale
 from services.vision.epipolar import parallax_deg, reprojection_px, triangulate
 from services.vision.features import Corners, build_pyramid, detect_fast, half_sample, scene_fast_threshold
-from services.vision.map import Camera, Keyframe, Map
+from services.vision.map import Camera, Keyframe, Map, new_keyframe
 from services.vision.mapper_config import BundleConfig, InitConfig
 from services.vision.se3 import exp_so3, hat, inverse, make_pose
 
@@ -77,15 +77,8 @@ def build_keyframe(
     for lv, im in enumerate(pyr):
         n = None if corners_per_level is None else max(10, corners_per_level >> lv)
         corners.append(detect_fast(im, fast_threshold, border_px=8, max_corners=n, grid_px=max(8, 32 >> lv)))
-    return Keyframe(
-        id=kf_id,
-        T_world_cam=np.asarray(T_world_cam, dtype=np.float64).copy(),
-        camera=camera,
-        pyramid=pyr,
-        corners=corners,
-        frame_number=frame_number,
-        t_sample_ns=t_sample_ns,
-        fixed=fixed,
+    return new_keyframe(
+        kf_id, T_world_cam, camera, pyr, corners, frame_number=frame_number, t_sample_ns=t_sample_ns, fixed=fixed
     )
 
 

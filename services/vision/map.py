@@ -49,6 +49,32 @@ class Keyframe:
         return c
 
 
+def new_keyframe(
+    kf_id: int,
+    T_world_cam: npt.ArrayLike,
+    camera: Camera,
+    pyramid: list[Image],
+    corners: list[Corners],
+    *,
+    frame_number: int = 0,
+    t_sample_ns: int = 0,
+    fixed: bool = False,
+    thumbnail: npt.NDArray[np.float32] | None = None,
+) -> Keyframe:
+    """A Keyframe with its own float64 copy of T_world_cam (the caller's array may change afterwards)."""
+    return Keyframe(
+        id=kf_id,
+        T_world_cam=np.asarray(T_world_cam, dtype=np.float64).copy(),
+        camera=camera,
+        pyramid=pyramid,
+        corners=corners,
+        frame_number=frame_number,
+        t_sample_ns=t_sample_ns,
+        thumbnail=thumbnail,
+        fixed=fixed,
+    )
+
+
 @dataclass
 class MapPoint:
     """A 3D point with the keyframe patch it was made from and its observations."""

@@ -51,7 +51,7 @@ import numpy.typing as npt
 
 from services.vision.config import TrackerConfig
 from services.vision.features import Corners, build_pyramid, detect_fast, scene_fast_threshold
-from services.vision.map import Camera, Keyframe, Map
+from services.vision.map import Camera, Keyframe, Map, new_keyframe
 from services.vision.patch import MatchArrays, PointCache, find_points_arrays, make_point_cache, prepare_target
 from services.vision.pose import PoseResult, estimate_pose, level_sigma_px
 from services.vision.relocaliser import Relocaliser, make_thumbnail
@@ -159,16 +159,9 @@ def make_keyframe(
     )
     thr = scene_fast_threshold(pyr[0], cfg.fast_threshold, cfg.fast_threshold_poor, cfg.poor_scene_corners)
     corners = [detect_fast(im, thr, max_corners=cfg.keyframe_max_corners[i]) for i, im in enumerate(pyr)]
-    return Keyframe(
-        id=keyframe_id,
-        T_world_cam=np.asarray(T_world_cam, dtype=np.float64).copy(),
-        camera=camera,
-        pyramid=pyr,
-        corners=corners,
-        frame_number=frame_number,
-        t_sample_ns=t_sample_ns,
-        thumbnail=make_thumbnail(pyr, cfg.thumbnail_level, cfg.thumbnail_blur_sigma_px),
-    )
+    thumbnail = make_thumbnail(pyr, cfg.thumbnail_level, cfg.thumbnail_blur_sigma_px)
+    return new_keyframe(keyframe_id, T_world_cam, camera, pyr, corners, frame_number=frame_number,
+                        t_sample_ns=t_sample_ns, thumbnail=thumbnail)  # fmt: skip
 
 
 def _evenly(idx: IntArray, n: int) -> IntArray:

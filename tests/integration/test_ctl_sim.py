@@ -3,36 +3,25 @@ with the battery too low, goto while landed, a push too large, an unknown drone 
 
 from __future__ import annotations
 
-import os
 import random
 import re
-import signal
-import subprocess
-import sys
 
 import pytest
 
 from dronestab.cli import main as cli_main
 from schemas import Navdata
-from tests.integration.conftest import wait_until
+from tests.integration.conftest import service_processes, wait_until
 
 pytestmark = pytest.mark.integration
 
 
 def test_ctl_verbs_and_refusals_against_the_simulator(router_endpoint, bus_factory, capsys) -> None:
     address = f"127.0.0.{random.randint(20, 250)}"
-    env = {**os.environ, "RUST_LOG": "error"}
     ep = ["--connect", router_endpoint]
-    procs = [
-        subprocess.Popen([sys.executable, "-m", "dronestab", "sim", "--address", address, "--no-video",
-                          "--battery", "12", *ep], env=env),
-        subprocess.Popen([sys.executable, "-m", "dronestab", "link", "--drone", address, "--no-video", *ep], env=env),
-        subprocess.Popen([sys.executable, "-m", "dronestab", "control", *ep], env=env),
-    ]  # fmt: skip
+    argvs = [["sim", "--address", address, "--no-video", "--battery", "12"],
+             ["link", "--drone", address, "--no-video"], ["control"]]  # fmt: skip
     bus = bus_factory("tester")
-    try:
-        for service in ("sim", "link", "control"):
-            assert bus.wait_alive(service, 30), service
+    with service_processes(router_endpoint, argvs, bus, stop_timeout_s=20):
         nav = bus.subscribe_latest("link/navdata", Navdata)
         wait_until(lambda: (m := nav.get()) is not None and m.ctrl_state_name == "LANDED", 30, "landed navdata")
         assert cli_main(["ctl", "status", *ep]) == 0
@@ -47,33 +36,17 @@ def test_ctl_verbs_and_refusals_against_the_simulator(router_endpoint, bus_facto
         assert cli_main(["ctl", "push", "5", "0", *ep]) == 1
         assert cli_main(["ctl", "land", *ep, "--drone-id", "nobody"]) == 1
         assert "no dronestab service is alive for drone 'nobody'" in capsys.readouterr().out
-    finally:
-        for p in procs:
-            p.send_signal(signal.SIGTERM)
-        for p in procs:
-            try:
-                p.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
 
 
 def test_ctl_goto_before_the_map_and_vision_verbs_without_vision(router_endpoint, bus_factory, capsys) -> None:
     """Flying on navdata alone (no visual map yet): goto and hold are refused with the reason, keyframe says no
     service serves it (the vision service is not running), emergency is honoured."""
     address = f"127.0.0.{random.randint(20, 250)}"
-    env = {**os.environ, "RUST_LOG": "error"}
     ep = ["--connect", router_endpoint]
-    procs = [
-        subprocess.Popen([sys.executable, "-m", "dronestab", "sim", "--address", address, "--no-video", *ep], env=env),
-        subprocess.Popen([sys.executable, "-m", "dronestab", "link", "--drone", address, "--no-video", *ep], env=env),
-        subprocess.Popen([sys.executable, "-m", "dronestab", "fusion", *ep], env=env),
-        subprocess.Popen([sys.executable, "-m", "dronestab", "control", *ep], env=env),
-    ]  # fmt: skip
+    argvs = [["sim", "--address", address, "--no-video"], ["link", "--drone", address, "--no-video"], ["fusion"],
+             ["control"]]  # fmt: skip
     bus = bus_factory("tester")
-    try:
-        for service in ("sim", "link", "fusion", "control"):
-            assert bus.wait_alive(service, 30), service
+    with service_processes(router_endpoint, argvs, bus, stop_timeout_s=20):
         nav = bus.subscribe_latest("link/navdata", Navdata)
         wait_until(lambda: (m := nav.get()) is not None and m.ctrl_state_name == "LANDED", 30, "landed navdata")
         assert cli_main(["ctl", "takeoff", "--timeout", "15", *ep]) == 0
@@ -86,12 +59,3 @@ def test_ctl_goto_before_the_map_and_vision_verbs_without_vision(router_endpoint
         assert "no service answered ops/keyframe" in capsys.readouterr().out
         assert cli_main(["ctl", "emergency", *ep]) == 0
         wait_until(lambda: (m := nav.get()) is not None and not m.flying, 10, "motors cut")
-    finally:
-        for p in procs:
-            p.send_signal(signal.SIGTERM)
-        for p in procs:
-            try:
-                p.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()

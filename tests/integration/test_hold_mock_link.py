@@ -7,10 +7,6 @@ Every wait is on an event (a message or a condition on the latest one), never a 
 from __future__ import annotations
 
 import math
-import os
-import signal
-import subprocess
-import sys
 from collections.abc import Callable, Iterator
 
 import numpy as np
@@ -18,7 +14,7 @@ import pytest
 
 from dronestab.bus import Bus
 from schemas import ControlStatus, FusionState, Navdata, OpsRequest, SimTruth
-from tests.integration.conftest import wait_until
+from tests.integration.conftest import service_processes, wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -33,29 +29,10 @@ FILTER_MAX_M = 0.04  # [m] fusion's horizontal estimate − truth at the end
 
 @pytest.fixture
 def stack(router_endpoint: str, bus_factory: Callable[[str], Bus]) -> Iterator[Bus]:
-    env = {**os.environ, "RUST_LOG": "error"}
-    procs = [
-        subprocess.Popen([sys.executable, "-m", "dronestab", *args, "--connect", router_endpoint], env=env)
-        for args in (
-            ["link", "--mock", "college-room", "--seed", "1", "--oracle-vision", "--no-video"],
-            ["fusion"],
-            ["control"],
-        )
-    ]
     bus = bus_factory("tester")
-    try:
-        for service in ("link", "fusion", "control"):
-            assert bus.wait_alive(service, 30), f"{service} never declared alive/{service}"
+    link = ["link", "--mock", "college-room", "--seed", "1", "--oracle-vision", "--no-video"]
+    with service_processes(router_endpoint, [link, ["fusion"], ["control"]], bus):
         yield bus
-    finally:
-        for p in reversed(procs):
-            p.send_signal(signal.SIGTERM)
-        for p in reversed(procs):
-            try:
-                p.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
 
 
 def _xy(t: SimTruth) -> np.ndarray:

@@ -11,10 +11,6 @@ tracker is back (relocalised or tracking good). Every wait is on a message or li
 from __future__ import annotations
 
 import math
-import os
-import signal
-import subprocess
-import sys
 import time
 from collections.abc import Callable, Iterator
 
@@ -22,7 +18,7 @@ import pytest
 
 from dronestab.bus import Bus
 from schemas import FusionState, MapUpdate, Navdata, OpsRequest, SimTruth, VisionPose
-from tests.integration.conftest import wait_until
+from tests.integration.conftest import service_processes, wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -33,30 +29,12 @@ RECOVER_S = 1.0  # [s] the tracker is back within this long of the view returnin
 
 @pytest.fixture
 def stack(router_endpoint: str, bus_factory: Callable[[str], Bus]) -> Iterator[Bus]:
-    env = {**os.environ, "RUST_LOG": "error"}
-    procs = [
-        subprocess.Popen([sys.executable, "-m", "dronestab", *args, "--connect", router_endpoint], env=env)
-        for args in (
-            ["link", "--mock", "college-room", "--seed", "2", "--navdata-mode", "full"],
-            ["vision"],
-            ["fusion"],
-            ["control"],
-        )
-    ]
     bus = bus_factory("tester")
-    try:
-        for service in ("link", "vision", "mapper", "fusion", "control"):
-            assert bus.wait_alive(service, 40), f"{service} never declared alive/{service}"
+    argvs = [["link", "--mock", "college-room", "--seed", "2", "--navdata-mode", "full"], ["vision"], ["fusion"],
+             ["control"]]  # fmt: skip
+    alive = ("link", "vision", "mapper", "fusion", "control")  # the vision service starts the mapper process
+    with service_processes(router_endpoint, argvs, bus, alive=alive, alive_timeout_s=40):
         yield bus
-    finally:
-        for p in reversed(procs):
-            p.send_signal(signal.SIGTERM)
-        for p in reversed(procs):
-            try:
-                p.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
 
 
 def test_vision_initialises_tracks_and_recovers_from_a_covered_lens(stack: Bus) -> None:

@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 
 from services.vision.bundle import bundle_adjust, global_bundle_adjust, local_bundle_adjust, local_keyframes
-from services.vision.camera import R_BODY_CAM_ARDRONE2, FovCamera
-from services.vision.map import Keyframe, Map
+from services.vision.camera import FovCamera
+from services.vision.map import Map
 from services.vision.mapper_config import BundleConfig
-from services.vision.se3 import exp_se3, exp_so3, inverse, make_pose, transform
+from services.vision.se3 import inverse, transform
+from services.vision.synthetic import ba_truth_map, perturb_map
 
 CAMERA = FovCamera.ardrone2_front()
 NOISE_PX = 0.5
@@ -22,28 +23,7 @@ NOISE_PX = 0.5
 def _truth_map(n_kf: int = 5, n_points: int = 1000, seed: int = 0) -> Map:
     """Keyframes 10 cm apart sideways (and a little up/forward), looking along world +x into a 2-4.5 m deep volume;
     every point observed (exactly) in every keyframe whose image it falls in. Keyframe 0 is fixed."""
-    rng = np.random.default_rng(seed)
-    m = Map()
-    for i in range(n_kf):
-        R = exp_so3(rng.normal(0.0, 0.02, 3)) @ R_BODY_CAM_ARDRONE2
-        c = np.array([0.03 * rng.normal(), -0.1 * i, 0.9 + 0.03 * rng.normal()])
-        kf = Keyframe(i, make_pose(R, c), CAMERA, pyramid=[], fixed=(i == 0))
-        m.add_keyframe(kf)
-    n = 0
-    while n < n_points:
-        p = np.array([rng.uniform(2.0, 4.5), rng.uniform(-2.0, 2.0), rng.uniform(-0.3, 2.2)])
-        obs = {}
-        for k, kf in m.keyframes.items():
-            uv, valid = CAMERA.project_valid(transform(kf.T_cam_world, p))
-            if valid[0] and CAMERA.in_image(uv, 4.0)[0]:
-                obs[k] = uv[0]
-        if len(obs) < 2:
-            continue
-        src = min(obs)
-        mp = m.add_point(p, src, 0, obs[src])
-        mp.observations = obs
-        n += 1
-    return m
+    return ba_truth_map(np.random.default_rng(seed), n_kf, n_points, camera=CAMERA)
 
 
 def _noisy(m: Map, noise_px: float, seed: int) -> Map:
@@ -57,22 +37,10 @@ def _noisy(m: Map, noise_px: float, seed: int) -> Map:
 
 
 def _perturb(m: Map, seed: int, pose_m: float = 0.01, pose_deg: float = 0.5, point_m: float = 0.02) -> Map:
-    """Perturb every non-fixed pose (keyframe 1's distance from keyframe 0 kept: it is the scale gauge) and every
-    point."""
-    rng = np.random.default_rng(seed)
+    """A perturbed copy: every non-fixed pose (keyframe 1's distance from keyframe 0 kept: it is the scale gauge)
+    and every point."""
     out = copy.deepcopy(m)
-    c0 = out.keyframes[0].centre
-    for k, kf in out.keyframes.items():
-        if kf.fixed:
-            continue
-        xi = np.r_[rng.normal(0.0, pose_m / np.sqrt(3), 3), np.radians(rng.normal(0.0, pose_deg / np.sqrt(3), 3))]
-        d0 = np.linalg.norm(kf.centre - c0)
-        kf.T_world_cam = kf.T_world_cam @ exp_se3(xi)
-        if k == 1:
-            off = kf.centre - c0
-            kf.T_world_cam[:3, 3] = c0 + off / np.linalg.norm(off) * d0
-    for p in out.points.values():
-        p.p_world = p.p_world + rng.normal(0.0, point_m / np.sqrt(3), 3)
+    perturb_map(out, np.random.default_rng(seed), pose_m, pose_deg, point_m)
     return out
 
 

@@ -3,7 +3,7 @@ forward and yaw moves, batched == single path, and rejection of repeated texture
 
 `synthetic_map` (also used by the tracker and relocaliser tests) builds a one-keyframe map of the renderer's scene
 with exact 3-D points: FAST corners per level, depth from the renderer's inverse-depth buffer through a local plane fit
-(which also gives the true surface normal), corners on depth edges dropped."""
+(which also gives the true surface normal), corners on depth edges dropped (`services.vision.synthetic.truth_map`)."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ import pytest
 from services.sim.renderer import Renderer
 from services.sim.scene import load_scene
 from services.vision.camera import FovCamera, PinholeRadTanCamera
-from services.vision.features import Corners, build_pyramid, detect_fast, level_to_zero
+from services.vision.features import Corners, build_pyramid, detect_fast
 from services.vision.map import Keyframe, Map
 from services.vision.patch import (
     find_point,
@@ -27,6 +27,7 @@ from services.vision.patch import (
     zmssd,
 )
 from services.vision.se3 import exp_se3, inverse
+from services.vision.synthetic import truth_map
 
 CAMERA = FovCamera.ardrone2_front()
 MAX_CORNERS_PER_LEVEL = (300, 150, 80, 40)
@@ -68,34 +69,7 @@ def synthetic_map(
     inv_depth = r.render_layers(T).inverse_depth.astype(np.float64)
     pyr = build_pyramid(img, 4)
     corners = [detect_fast(im, max_corners=m) for im, m in zip(pyr, MAX_CORNERS_PER_LEVEL, strict=True)]
-    m = Map()
-    m.add_keyframe(Keyframe(0, T.copy(), CAMERA, pyr, corners, fixed=True))
-    h, w = inv_depth.shape
-    hw = half_window_px
-    for level, c in enumerate(corners):
-        for uv_l in c.uv:
-            uv0 = level_to_zero(uv_l, level)
-            x0, y0 = round(float(uv0[0])), round(float(uv0[1]))
-            if x0 - hw < 0 or y0 - hw < 0 or x0 + hw >= w or y0 + hw >= h:
-                continue
-            win = inv_depth[y0 - hw : y0 + hw + 1, x0 - hw : x0 + hw + 1]
-            if np.any(win <= 0):
-                continue
-            uu, vv = np.meshgrid(np.arange(x0 - hw, x0 + hw + 1), np.arange(y0 - hw, y0 + hw + 1))
-            xy = CAMERA.unproject(np.stack([uu.ravel(), vv.ravel()], axis=1))
-            z = 1.0 / win.ravel()
-            P = np.c_[xy * z[:, None], z]
-            centre = P.mean(axis=0)
-            _, s, vt = np.linalg.svd(P - centre)
-            if s[2] > 0.02 * s[1]:  # not one plane: a depth edge
-                continue
-            n = vt[2]
-            ray = np.r_[CAMERA.unproject(uv0[None])[0], 1.0]
-            p_cam = ray * (n @ centre) / (n @ ray)
-            if n @ p_cam > 0:
-                n = -n
-            m.add_point(T[:3, :3] @ p_cam + T[:3, 3], 0, level, uv0, T[:3, :3] @ n)
-    return m
+    return truth_map(Keyframe(0, T.copy(), CAMERA, pyr, corners, fixed=True), inv_depth, half_window_px)
 
 
 @functools.lru_cache(maxsize=2)
