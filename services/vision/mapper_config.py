@@ -101,8 +101,12 @@ class InitConfig:
     # [-] a solution (of the chosen model's decompositions) counts as ambiguous with the best when it puts at least
     # this fraction of the best's points in front of both cameras (a plane's two homography solutions: both ~all)
     solution_ambiguity_ratio: float = 0.75
-    # [deg] with a motion prior, solutions moving keyframe 2 farther than this from the prior direction are rejected
-    max_prior_angle_deg: float = 35.0
+    # [deg] with a motion prior, solutions moving keyframe 2 farther than this from the prior direction are rejected.
+    # The prior is the filter's navdata-only displacement: its climb is the altimeter's, its sideways part drifts with
+    # the navdata velocity bias (a true 25 cm read as 17 cm), so on the bus it is 30-45 deg off now and then (35 deg
+    # refused 2 runs in 3 of the vision integration test, 50 deg 1 in 3: the drone had drifted backwards); the wrong
+    # solutions it must catch (a far scene's forward-for-sideways, a plane's mirror solution) sit 80-122 deg away.
+    max_prior_angle_deg: float = 70.0
     # [deg] the direction of the move must be fixed by the images, not only by the prior: the largest 1-sigma axis
     # of its first-order covariance under the epipolar residuals (init.direction_sigma_deg) may be at most this.
     # Measured (10 cm right + 15 cm up, 5 seeds each): college-room 0.1-0.6 deg, bare-wall 0.2-0.3, house-frontage
