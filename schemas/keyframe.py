@@ -20,7 +20,9 @@ class KeyframeCandidate(Message, frozen=True, kw_only=True):
     height: Annotated[int, msgspec.Meta(ge=0, description="[px]")] = 0
     image_gray: Annotated[bytes, doc("uint8 grey image, row-major, width*height bytes")] = b""
     map_version: Annotated[int, doc("map version the pose was tracked against")] = 0
-    reason: Annotated[str, doc("why: 'init1', 'init2', 'auto', 'request'")] = "auto"
+    reason: Annotated[
+        str, doc("why: 'init1', 'trail' (a frame between the init keyframes), 'init2', 'auto', 'request'")
+    ] = "auto"
     measured_ids: Annotated[list[int], doc("map points the tracker found in this frame (inliers)")] = msgspec.field(
         default_factory=list
     )

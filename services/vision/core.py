@@ -54,12 +54,15 @@ class InitProcedure:
     default_baseline_m: float = 0.10  # [m] 0.02-1: the paper's sideways move when the filter cannot measure it
     min_baseline_m: float = 0.03  # [m] 0.005-0.5: a filter displacement below this is not trusted as the baseline
     max_candidate_wait_s: float = 3.0  # [s] 0.5-30: a keyframe candidate not in the map after this is given up
+    trail_every_frames: int = 3  # [frames] 1-30: between the init keyframes, every n-th frame goes to the mapper
 
     def __post_init__(self) -> None:
         if not 0.02 <= self.default_baseline_m <= 1.0:
             raise ValueError(f"default_baseline_m {self.default_baseline_m} must be in [0.02, 1] m")
         if not 0.005 <= self.min_baseline_m <= 0.5:
             raise ValueError(f"min_baseline_m {self.min_baseline_m} must be in [0.005, 0.5] m")
+        if not 1 <= self.trail_every_frames <= 30:
+            raise ValueError(f"trail_every_frames {self.trail_every_frames} must be in [1, 30]")
         if not 0.5 <= self.max_candidate_wait_s <= 30.0:
             raise ValueError(f"max_candidate_wait_s {self.max_candidate_wait_s} must be in [0.5, 30] s")
 
@@ -116,6 +119,8 @@ class TrackerCore:
         self._p1: FloatArray | None = None  # filter position at keyframe 1 [m]
         self._yaw1 = 0.0  # filter yaw at keyframe 1 [rad]: the map's yaw 0
         self._R1: FloatArray | None = None  # R_world_cam of keyframe 1
+        self._init1_id = 0
+        self._since_trail = 0
         self._next_kf_id = 0
         self._in_flight: tuple[int, float] | None = None  # (candidate id, monotonic time sent)
         self._last_pose: TrackResult | None = None
@@ -160,6 +165,23 @@ class TrackerCore:
         """Track one frame (when a map exists) and return its `vision/pose` and maybe a keyframe candidate."""
         self.stats.frames += 1
         self._frame = _Frame(image, t_sample_ns, frame_number)
+        if self.state == "init1":
+            # Between the two initialisation keyframes the mapper follows the corners of keyframe 1 through the
+            # frames (PTAM's trails): the move can take many seconds (wind, a slow goto), too far for one LK step.
+            self._since_trail += 1
+            if self._since_trail >= self.init_cfg.trail_every_frames:
+                self._since_trail = 0
+                h, w = image.shape
+                trail = KeyframeCandidate(
+                    t_sample_ns=t_sample_ns,
+                    keyframe_id=self._init1_id,
+                    frame_number=frame_number,
+                    width=w,
+                    height=h,
+                    image_gray=np.ascontiguousarray(image).tobytes(),
+                    reason="trail",
+                )
+                return self._lost_pose(t_sample_ns, frame_number), trail
         if self.state != "tracking" or not self.map.points:
             return self._lost_pose(t_sample_ns, frame_number), None
         res = self.tracker.track(image, t_sample_ns, frame_number)
@@ -273,6 +295,8 @@ class TrackerCore:
             assert c is not None
             self._in_flight = None
             self._R1 = R
+            self._init1_id = c.keyframe_id
+            self._since_trail = 0
             self._p1 = self._filter_position()
             self._yaw1 = self._fusion.state.yaw if self._fusion is not None else 0.0
             self.state = "init1"

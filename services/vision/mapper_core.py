@@ -2,6 +2,7 @@
 
 - `init1` candidate: the start of a (re)initialisation — the current map, if any, is thrown away (the reset counter
   goes up so the tracker and fusion know poses jump) and keyframe 1 is kept.
+- `trail` candidates (every few frames between the two): the initialiser follows keyframe 1's corners into them.
 - `init2` candidate: `Initialiser` builds the map from keyframes 1 and 2 with the baseline the candidate's pose
   carries (|t| of its `T_map_cam`: the filter's displacement in the map frame, or the configured 10 cm); when that
   move climbed (the control's maneuver goes 10 cm right and 15 cm up), the scale comes from the altitude change
@@ -40,6 +41,7 @@ class MapperStats:
     init_failures: int = 0
     keyframes_added: int = 0
     idle_runs: int = 0
+    trail_frames: int = 0
     last_ms: float = 0.0
     last_message: str = ""
 
@@ -102,7 +104,15 @@ class MapperCore:
 
     def _on_candidate(self, c: KeyframeCandidate) -> MapUpdate | None:
         image = self._image(c)
+        if c.reason == "trail":  # a frame between the init keyframes: follow keyframe 1's corners into it
+            if self._init1 is not None and self.initialiser.started:
+                self.stats.trail_frames += 1
+                alive = self.initialiser.add_frame(image)
+                if self.stats.trail_frames % 30 == 0:
+                    log.info("initialisation: %d trails alive after %d frames", alive, self.stats.trail_frames)
+            return None
         if c.reason == "init1":
+            self.stats.trail_frames = 0
             had_map = bool(self.map.keyframes)
             self._reset_counter += 1
             self.map = Map(reset_counter=self._reset_counter)

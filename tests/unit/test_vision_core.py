@@ -70,9 +70,14 @@ def test_initialise_then_track_against_truth(world) -> None:
     first = core.request_keyframe()
     assert first.ok and first.candidate is not None and first.candidate.reason == "init1", first.message
     assert _send(first.candidate, mapper, core) is None
-    for k in range(1, 11):  # the sideways move, 1 cm per frame
-        pose, _ = frame(_pose(T0, 0.01 * k))
+    trails = 0
+    for k in range(1, 11):  # the sideways move, 1 cm per frame; every 3rd frame goes to the mapper as a trail frame
+        pose, trail = frame(_pose(T0, 0.01 * k))
         assert pose.quality == "lost" and pose.scale_status == "initialising"
+        if trail is not None:
+            assert trail.reason == "trail" and _send(trail, mapper, core) is None
+            trails += 1
+    assert trails == 3 and mapper.stats.trail_frames == 3
     second = core.request_keyframe()
     assert second.ok and second.wait_for_init and "10.0 cm" in second.message, second.message
     up = _send(second.candidate, mapper, core)
