@@ -125,7 +125,9 @@ class InitConfig:
     rotation_residual_ratio: float = 2.0  # [-] ... or less than this factor x the essential matrix's own residual
     min_tracked: int = 100  # correspondences needed after tracking
     min_inliers: int = 60  # essential-matrix inliers needed
-    min_points: int = 50  # triangulated points needed (after BA and culling)
+    # Triangulated points needed (after BA and culling). 50 let a 56-point, 0.9-deg-parallax house-frontage map through
+    # on the bus, and the drone holding on it flew 8 m away before the geofence caught it.
+    min_points: int = 100
     max_final_rms_px: float = 1.5  # [px] BA must end below this RMS reprojection error
     max_depth_baselines: float = 500.0  # [baselines] points farther than this are dropped (parallax ~0.1 deg)
 
