@@ -39,7 +39,6 @@ keyframe-2 camera coordinates (OpenCV's recoverPose convention x2 = R x1 + t).
 
 from __future__ import annotations
 
-import logging
 import math
 import time
 from dataclasses import dataclass, field
@@ -54,8 +53,6 @@ from services.vision.features import Corners, build_pyramid, detect_fast, half_s
 from services.vision.map import Camera, Keyframe, Map, new_keyframe
 from services.vision.mapper_config import BundleConfig, InitConfig
 from services.vision.se3 import exp_so3, hat, inverse, make_pose
-
-log = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
 Image = npt.NDArray[np.uint8]
@@ -674,15 +671,6 @@ class Initialiser:
                 m = (inl_h if model == "homography" else inl_e).copy()
                 m[np.flatnonzero(m)[~near.good]] = False
                 par = float(np.median(_angles_deg((near.R @ rays1[m].T).T, rays2[m])))
-                best = plausible[0]
-                rivals = [sol for sol in plausible[1:] if _angle_between_deg(sol.centre_dir, best.centre_dir) > 10.0]
-                if model == "essential" and not rivals and par >= cfg.images_over_prior_parallax_deg:
-                    # Strong parallax and one motion: the images know the direction better than the filter, whose
-                    # sideways part drifts (house-frontage in wind: 13-21 deg of parallax, the drone blown left
-                    # while the navdata-only filter saw a climb).
-                    log.info("initialisation: the images (%.1f deg parallax) overrule the motion prior (%.0f deg off)",
-                             par, best.prior_angle_deg)  # fmt: skip
-                    return best, ""
                 notes.append(
                     f"the {model} moves keyframe 2 towards {_fmt_dir(near.centre_dir)}, {near.prior_angle_deg:.0f} "
                     f"deg from the motion prior {_fmt_dir(prior)} (max {cfg.max_prior_angle_deg:g} deg; median "

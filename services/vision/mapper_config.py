@@ -107,8 +107,6 @@ class InitConfig:
     # refused 2 runs in 3 of the vision integration test, 50 deg 1 in 3: the drone had drifted backwards); the wrong
     # solutions it must catch (a far scene's forward-for-sideways, a plane's mirror solution) sit 80-122 deg away.
     max_prior_angle_deg: float = 70.0
-    # [deg] ... unless the essential matrix has one motion and at least this median parallax: then the images decide
-    images_over_prior_parallax_deg: float = 5.0
     # [deg] the direction of the move must be fixed by the images, not only by the prior: the largest 1-sigma axis
     # of its first-order covariance under the epipolar residuals (init.direction_sigma_deg) may be at most this.
     # Measured (10 cm right + 15 cm up, 5 seeds each): college-room 0.1-0.6 deg, bare-wall 0.2-0.3, house-frontage
@@ -160,7 +158,6 @@ class InitConfig:
         _in("homography_ratio", self.homography_ratio, 0.0, 1.0)
         _in("solution_ambiguity_ratio", self.solution_ambiguity_ratio, 0.1, 1.0)
         _in("max_prior_angle_deg", self.max_prior_angle_deg, 1.0, 90.0, "deg")
-        _in("images_over_prior_parallax_deg", self.images_over_prior_parallax_deg, 0.5, 90.0, "deg")
         _in("max_direction_sigma_deg", self.max_direction_sigma_deg, 0.05, 90.0, "deg")
         _in("max_reprojection_px", self.max_reprojection_px, 0.1, 20.0, "px")
         _in("min_point_parallax_deg", self.min_point_parallax_deg, 0.0, 30.0, "deg")
