@@ -1,5 +1,5 @@
 """`dronestab fusion` as a real process on a test router: liveliness, navdata + poses in, fusion/state out at
-≥ 30 Hz with the prediction to now + 0.2 s."""
+≥ 30 Hz with the prediction to now + the configured horizon."""
 
 from __future__ import annotations
 
@@ -20,6 +20,7 @@ from schemas.fusion_state import FusionState
 from schemas.geometry import Pose, Quat, Vec3
 from schemas.navdata import Navdata
 from schemas.vision_pose import VisionPose
+from services.fusion.config import FusionConfig
 from services.fusion.simdata import _quat_of
 from tests.integration.conftest import wait_until
 
@@ -88,6 +89,7 @@ def test_fusion_service_publishes_the_predicted_state(fusion_proc, bus_factory) 
     assert abs(final.state.x - 0.5) < 0.02 and abs(final.state.y + 0.2) < 0.02 and abs(final.state.z - 1.0) < 0.02
     assert abs(final.state.yaw) < math.radians(1.0)  # world yaw from vision; the navdata yaw zero is an offset
     assert abs(final.yaw_offset - math.radians(40.0)) < math.radians(1.0)
-    # predicted to publish time + 0.2 s, from a filtered state about 60 ms old
-    assert abs((final.t_predicted_ns - final.t_pub_ns) - 200_000_000) < 20_000_000
+    # predicted to publish time + the horizon, from a filtered state about 60 ms old
+    horizon_ns = round(FusionConfig().prediction_horizon_s * 1e9)
+    assert abs((final.t_predicted_ns - final.t_pub_ns) - horizon_ns) < 20_000_000
     assert 0 < final.t_pub_ns - final.t_sample_ns < 300_000_000
