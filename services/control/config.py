@@ -237,8 +237,10 @@ class InitConfig:
     measured: a 25 cm true move read as 17 cm), as tum_ardrone's autoInit climbs for the same reason. [tum]"""
     baseline_speed_m_s: float = 0.1
     """[m/s] 0.02–1. Speed of the baseline move. [estimate] slow: navdata-only dead reckoning is good over ~1 s."""
-    keyframe_timeout_s: float = 3.0
-    """[s] 0.2–30. An ops/keyframe without a reply after this fails the manoeuvre. [estimate]"""
+    keyframe_timeout_s: float = 15.0
+    """[s] 0.2–30. An ops/keyframe without a reply after this fails the manoeuvre; the second one's reply waits for
+    the mapper's initialisation (LK, E and H, bundle adjustment): measured 1–4 s with the whole stack on 2 cores, so
+    3 s failed `make run` now and then. [measured]"""
 
     def __post_init__(self) -> None:
         _check_fields(

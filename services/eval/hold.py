@@ -189,9 +189,11 @@ def _fly(opts: HoldOptions, mode: str, seed: int, bus: Bus) -> RunResult:
             if st is not None and st.vision_used:
                 break
     if mode != "onboard":
-        hold = bus.request("hold", OpsRequest(verb="hold", timeout_s=5.0), timeout_s=6.0)
-        if not hold.ok:
-            return RunResult(mode, seed, False, f"hold: {hold.message}")
+        deadline = time.monotonic() + 10.0  # right after a new map fusion may drop it for a moment: ask again
+        while not (hold := bus.request("hold", OpsRequest(verb="hold", timeout_s=5.0), timeout_s=6.0)).ok:
+            if time.monotonic() > deadline:
+                return RunResult(mode, seed, False, f"hold: {hold.message}")
+            time.sleep(0.5)
     time.sleep(opts.settle_before_push_s)
     truths: list[SimTruth] = []
     while (t := truth_q.get()) is not None:

@@ -32,6 +32,7 @@ WAIT_SERVICES_S = 60.0  # [s] how long to wait for the needed services' liveline
 CLIMB_S = 2.0  # [s] after the take-off reply, the firmware's climb settles
 SETTLE_S = 4.0  # [s] hold before the push
 INIT_ATTEMPTS = 3  # map initialisations tried before the mission gives up
+HOLD_RETRY_S = 10.0  # [s] how long a refused hold is asked again after the map initialisation
 VISION_USED_WAIT_S = 5.0  # [s] after the map is made, how long fusion may take to use the visual pose
 
 
@@ -115,7 +116,17 @@ def run_mission(bus: Any, opts: MissionOptions, out: TextIO) -> MissionResult:
                 st, _ = fusion.wait_newer(fusion.count, timeout=0.5)
                 if st is not None and st.vision_used:
                     break
-        request("hold", 5.0)
+        # Right after a new map fusion may still drop the visual pose for a moment (its scale settles): hold is
+        # asked again, bounded, until granted.
+        deadline = time.monotonic() + HOLD_RETRY_S
+        while True:
+            try:
+                request("hold", 5.0)
+                break
+            except _Step:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.5)
         if opts.name == "hold-push":
             time.sleep(SETTLE_S)
             hold_point = _latest_truth(truth_q)

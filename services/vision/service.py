@@ -264,6 +264,7 @@ class MapperService:
         bus.subscribe(topics.VISION_KEYFRAME, KeyframeCandidate, self._on_candidate)
         self._thread = threading.Thread(target=self._run, name="vision-mapper", daemon=True)
         self.published = 0
+        self.skipped_trails = 0
         self._idle_done_version = -1
 
     def _on_candidate(self, c: KeyframeCandidate) -> None:
@@ -298,6 +299,12 @@ class MapperService:
                         self._publish(self.core.idle(lambda: not self._q.empty() or self._stop.is_set()))
                         self._idle_done_version = self.core.map.version
                 else:
+                    if c.reason == "trail" and not self._q.empty():
+                        # A newer candidate waits: a trail frame is only worth following while it is the newest
+                        # (the trails then step over the skipped ones), so the mapper never falls behind the video
+                        # and the second init keyframe is not queued behind a backlog of them.
+                        self.skipped_trails += 1
+                        continue
                     try:
                         self._publish(self.core.on_candidate(c))
                     except ValueError as e:
