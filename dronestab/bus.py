@@ -344,10 +344,19 @@ class Bus:
     def alive_services(self, timeout_s: float = 1.0) -> set[str]:
         """Which services of this drone hold a liveliness token right now."""
         prefix = topics.alive_key(self.drone_id, "")
-        names = set()
-        for reply in self.session.liveliness().get(topics.alive_key(self.drone_id, "*"), timeout=timeout_s):
-            if reply.ok is not None:
-                names.add(str(reply.ok.key_expr)[len(prefix) :])
+        names: set[str] = set()
+        deadline = time.monotonic() + timeout_s
+        # A liveliness query now and then comes back with this session's own token only (seen in CI with zenoh
+        # 1.10, a client behind the router, while a liveliness subscriber saw the other token): ask again, bounded.
+        for _ in range(3):
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            for reply in self.session.liveliness().get(topics.alive_key(self.drone_id, "*"), timeout=left):
+                if reply.ok is not None:
+                    names.add(str(reply.ok.key_expr)[len(prefix) :])
+            if names - {self.service}:
+                break
         return names
 
     def wait_alive(self, service: str, timeout_s: float) -> bool:
