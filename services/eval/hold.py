@@ -40,9 +40,9 @@ import numpy as np
 from dronestab.bus import Bus, BusOptions, open_router
 from schemas import ControlCommand, ControlStatus, FusionState, LinkStatus, Navdata, OpsRequest, SimTruth
 from schemas.geometry import Vec3
+from services.ops.mission import INIT_ATTEMPTS, hold_here, init_map
 
 MODES = ("onboard", "navdata", "oracle", "vision")
-VISION_USED_WAIT_S = 5.0  # [s] after the map is made, how long fusion may take to use the visual pose
 HOLD_POINT_WINDOW_S = 2.0  # [s] the hold point is the mean true position over this long before the push
 METRICS = (
     "error_after_m",
@@ -175,25 +175,13 @@ def _fly(opts: HoldOptions, mode: str, seed: int, bus: Bus) -> RunResult:
         return RunResult(mode, seed, False, f"takeoff: {up.message}")
     time.sleep(2.0)  # the firmware's climb settles
     if mode == "vision":  # the paper's map initialisation: keyframe, 10 cm to the right, keyframe (ops/init)
-        for _attempt in range(3):  # a refused initialisation is retried (the maneuver starts from where it is)
-            init = bus.request("init", OpsRequest(verb="init", timeout_s=40.0), timeout_s=41.0)
-            if init.ok:
-                break
+        init = init_map(bus, lambda r: None)
         if not init.ok:
-            return RunResult(mode, seed, False, f"init (3 attempts): {init.message}")
-        # The map exists; fusion takes the visual pose after a few consistent frames: hold needs that.
-        fusion_latest = bus.subscribe_latest("fusion/state", FusionState)
-        deadline = time.monotonic() + VISION_USED_WAIT_S
-        while time.monotonic() < deadline:
-            st, _ = fusion_latest.wait_newer(fusion_latest.count, timeout=0.5)
-            if st is not None and st.vision_used:
-                break
+            return RunResult(mode, seed, False, f"init ({INIT_ATTEMPTS} attempts): {init.message}")
     if mode != "onboard":
-        deadline = time.monotonic() + 10.0  # right after a new map fusion may drop it for a moment: ask again
-        while not (hold := bus.request("hold", OpsRequest(verb="hold", timeout_s=5.0), timeout_s=6.0)).ok:
-            if time.monotonic() > deadline:
-                return RunResult(mode, seed, False, f"hold: {hold.message}")
-            time.sleep(0.5)
+        hold = hold_here(bus, lambda r: None)
+        if not hold.ok:
+            return RunResult(mode, seed, False, f"hold: {hold.message}")
     time.sleep(opts.settle_before_push_s)
     truths: list[SimTruth] = []
     while (t := truth_q.get()) is not None:

@@ -21,11 +21,12 @@ import contextlib
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
-from schemas import FusionState, Navdata, OpsRequest, SimTruth
+from schemas import FusionState, Navdata, OpsReply, OpsRequest, SimTruth
 
 MISSIONS = ("hold-push", "hover")
 WAIT_SERVICES_S = 60.0  # [s] how long to wait for the needed services' liveliness
@@ -67,6 +68,41 @@ class _Step(Exception):
     """A step that failed: the mission stops (and lands if flying)."""
 
 
+def init_map(bus: Any, on_reply: Callable[[OpsReply], None], attempts: int = INIT_ATTEMPTS) -> OpsReply:
+    """`ops/init` (the control's map-initialisation maneuver), retried when refused; after a success, wait
+    (bounded) until fusion uses the new map — it takes the visual pose after a few consistent frames, and `hold`
+    needs that. Every reply goes to `on_reply`; returns the last."""
+    for _ in range(attempts):
+        reply: OpsReply = bus.request(
+            "init", OpsRequest(verb="init", timeout_s=40.0, requester=bus.service), timeout_s=41.0
+        )
+        on_reply(reply)
+        if reply.ok:
+            break
+    if reply.ok:
+        fusion = bus.subscribe_latest("fusion/state", FusionState)
+        deadline = time.monotonic() + VISION_USED_WAIT_S
+        while time.monotonic() < deadline:
+            st, _ = fusion.wait_newer(fusion.count, timeout=0.5)
+            if st is not None and st.vision_used:
+                break
+    return reply
+
+
+def hold_here(bus: Any, on_reply: Callable[[OpsReply], None], within_s: float = HOLD_RETRY_S) -> OpsReply:
+    """`ops/hold`, asked again (bounded) while refused: right after a new map fusion may still drop the visual pose
+    for a moment (its scale settles). Every reply goes to `on_reply`; returns the last."""
+    deadline = time.monotonic() + within_s
+    while True:
+        reply: OpsReply = bus.request(
+            "hold", OpsRequest(verb="hold", timeout_s=5.0, requester=bus.service), timeout_s=6.0
+        )
+        on_reply(reply)
+        if reply.ok or time.monotonic() > deadline:
+            return reply
+        time.sleep(0.5)
+
+
 def run_mission(bus: Any, opts: MissionOptions, out: TextIO) -> MissionResult:
     """Fly the mission over `bus` (a dronestab.bus.Bus). Never raises for a refused step: the result says why."""
     res = MissionResult()
@@ -76,13 +112,19 @@ def run_mission(bus: Any, opts: MissionOptions, out: TextIO) -> MissionResult:
         out.write(f"[mission {time.monotonic() - t0:6.1f} s] {msg}\n")
         out.flush()
 
+    def record(reply: OpsReply) -> None:
+        res.steps.append({"verb": reply.verb, "ok": reply.ok, "message": reply.message, "elapsed_s": reply.elapsed_s})
+        say(f"{reply.verb}: {'ok' if reply.ok else 'FAILED'}: {reply.message}")
+
+    def check(reply: OpsReply) -> None:
+        if not reply.ok:
+            raise _Step(f"{reply.verb}: {reply.message}")
+
     def request(verb: str, timeout_s: float, **kw: float) -> None:
         req = OpsRequest(verb=verb, timeout_s=timeout_s, requester="mission", **kw)  # type: ignore[arg-type]
         reply = bus.request(verb, req, timeout_s=timeout_s + 1.0)
-        res.steps.append({"verb": verb, "ok": reply.ok, "message": reply.message, "elapsed_s": reply.elapsed_s})
-        say(f"{verb}: {'ok' if reply.ok else 'FAILED'}: {reply.message}")
-        if not reply.ok:
-            raise _Step(f"{verb}: {reply.message}")
+        record(reply)
+        check(reply)
 
     flying = False
     try:
@@ -101,32 +143,8 @@ def run_mission(bus: Any, opts: MissionOptions, out: TextIO) -> MissionResult:
         flying = True
         time.sleep(CLIMB_S)
         if "vision" in alive:
-            for attempt in range(1, INIT_ATTEMPTS + 1):  # a refused initialisation is reported and retried
-                try:
-                    request("init", 40.0)
-                    break
-                except _Step:
-                    if attempt == INIT_ATTEMPTS:
-                        raise
-                    say(f"map initialisation failed: retrying ({attempt + 1}/{INIT_ATTEMPTS})")
-            # The map exists; fusion takes the visual pose after a few consistent frames, and hold needs that.
-            fusion = bus.subscribe_latest("fusion/state", FusionState)
-            deadline = time.monotonic() + VISION_USED_WAIT_S
-            while time.monotonic() < deadline:
-                st, _ = fusion.wait_newer(fusion.count, timeout=0.5)
-                if st is not None and st.vision_used:
-                    break
-        # Right after a new map fusion may still drop the visual pose for a moment (its scale settles): hold is
-        # asked again, bounded, until granted.
-        deadline = time.monotonic() + HOLD_RETRY_S
-        while True:
-            try:
-                request("hold", 5.0)
-                break
-            except _Step:
-                if time.monotonic() > deadline:
-                    raise
-                time.sleep(0.5)
+            check(init_map(bus, record))  # a refused initialisation is reported and retried
+        check(hold_here(bus, record))
         if opts.name == "hold-push":
             time.sleep(SETTLE_S)
             hold_point = _latest_truth(truth_q)
