@@ -7,6 +7,10 @@
 part of the acceleration its model of the commands does not explain), world frame, predicted to `t_predicted_ns`,
 with their variances: the controller may cancel it with a tilt (feed-forward). Optional (0 when absent: messages
 without them still decode; variance 0 with mean 0 means "no estimate").
+
+`T_map_cam`/`v_map_cam` are the filtered state expressed in the visual map the filter is aligned to (map
+`map_reset_counter`): the camera's pose in map units at `t_sample_ns` and its velocity — the tracker's pose prior
+(issue: "pose prior at the frame's sample time from the fusion prediction"). Empty before a map is aligned.
 """
 
 from __future__ import annotations
@@ -46,8 +50,22 @@ class FusionState(Message, frozen=True, kw_only=True):
         float, msgspec.Meta(ge=0, description="[m²/s⁴] variance of disturbance_y (0 with no estimate)")
     ] = 0.0
 
+    map_reset_counter: Annotated[
+        int, msgspec.Meta(ge=-1, description="the vision/pose reset_counter T_map_cam refers to (-1: no map)")
+    ] = -1
+    T_map_cam: Annotated[
+        list[float], doc("camera pose in the visual map at t_sample_ns, 4x4 row-major, map units (empty: no map)")
+    ] = msgspec.field(default_factory=list)
+    v_map_cam: Annotated[
+        list[float], doc("[map units/s] camera velocity in the visual map at t_sample_ns (empty: no map)")
+    ] = msgspec.field(default_factory=list)
+
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.T_map_cam:
+            require_len("FusionState.T_map_cam", self.T_map_cam, 16)
+        if self.v_map_cam:
+            require_len("FusionState.v_map_cam", self.v_map_cam, 3)
         require_len("FusionState.covariance", self.covariance, STATE_DIM * STATE_DIM)
         require_finite(
             "FusionState.disturbance",

@@ -225,6 +225,10 @@ class FusionCore:
         xp = predict_mean(x, L.t_ns, t_pred, self.commands, f.params, self._out_step_ns)
         used = L.tracking and L.t_ns - L.last_vision_fused_ns <= self._timeout_ns
         var_dx, var_dy = self._disturbance_variance(t_pred)
+        cam = f.camera_in_map()
+        T_map_cam: list[float] = [] if cam is None else cam[0].ravel().tolist()
+        v_map_cam: list[float] = [] if cam is None else cam[1].tolist()
+        map_rc = L.map_reset_counter if cam is not None and L.map_reset_counter is not None else -1
         return FusionState(
             t_sample_ns=L.t_ns,
             state=_state_vector(x),
@@ -240,6 +244,9 @@ class FusionCore:
             disturbance_y=float(xp[m.DY]),
             disturbance_var_x=var_dx,
             disturbance_var_y=var_dy,
+            map_reset_counter=map_rc,
+            T_map_cam=T_map_cam,
+            v_map_cam=v_map_cam,
         )
 
     def _disturbance_variance(self, t_pred_ns: int) -> tuple[float, float]:

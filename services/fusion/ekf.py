@@ -419,6 +419,23 @@ class FusionFilter:
                 R[i, i] = f
         return z, R
 
+    def camera_in_map(self) -> tuple[Array, Array] | None:
+        """(T_map_cam 4x4, v_map_cam 3): the filtered state seen from the visual map it is aligned to — the inverse
+        of `vision_measurement` (p_map = Rαᵀ·(p_body + lever − o)/s, R_map_cam = Rαᵀ·R_wb·R_bc), velocity in map
+        units/s (the lever arm's rotation speed neglected: < 1 cm/s at hover yaw rates). None before any map."""
+        L = self.logic
+        if L.map_reset_counter is None or not L.ever_vision or L.scale <= 0.0:
+            return None
+        x = self.x
+        R_wb = rotation_world_body(float(x[m.ROLL]), float(x[m.PITCH]), float(x[m.YAW]))
+        Ra_T = rot_z(L.align_yaw).T
+        p_wc = x[[m.PX, m.PY, m.PZ]] + R_wb @ self._t_bc
+        T = np.eye(4)
+        T[:3, :3] = Ra_T @ R_wb @ self._R_bc
+        T[:3, 3] = Ra_T @ (p_wc - np.asarray(L.align_offset)) / L.scale
+        v = Ra_T @ x[[m.VX, m.VY, m.VZ]] / L.scale
+        return T, v
+
     def process_vision(self, s: VisionSample) -> None:
         cfg = self.cfg
         L = self.logic

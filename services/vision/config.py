@@ -57,6 +57,13 @@ class TrackerConfig:
     # --- motion model -----------------------------------------------------------------------------------------------
     velocity_decay_per_frame: float = 0.9  # [-] constant-velocity prior decays by this per frame (PTAM 0.9)
     max_prior_gap_s: float = 0.5  # [s] no velocity extrapolation across larger gaps
+    # --- fusion prior -----------------------------------------------------------------------------------------------
+    # The fusion state in the map (`FusionState.T_map_cam`) is extrapolated to the frame's sample time and tried
+    # before the motion model, if its map is this map and it is no further than this from the frame in time.
+    fusion_prior_max_age_s: float = 0.3  # [s] 0 disables the fusion prior
+    # A keyframe candidate is sent only if the tracked camera centre agrees with the fusion prior within this
+    # (when the filter is fusing vision; metres through the filter's map scale).
+    keyframe_filter_agreement_m: float = 0.10  # [m]
     # --- keyframe candidates ----------------------------------------------------------------------------------------
     keyframe_distance_depth_fraction: float = 0.1  # [-] x mean scene depth from every keyframe (PTAM 0.1)
     keyframe_min_interval_s: float = 0.6  # [s] since the newest keyframe (PTAM: 20 frames at 30 Hz)
@@ -103,6 +110,8 @@ class TrackerConfig:
         check("min_inliers_good", self.min_inliers_tracking, 10000)
         check("velocity_decay_per_frame", 0.0, 1.0)
         check("max_prior_gap_s", 0.0, 10.0)
+        check("fusion_prior_max_age_s", 0.0, 5.0)
+        check("keyframe_filter_agreement_m", 0.0, 10.0)
         check("keyframe_distance_depth_fraction", 0.0, 10.0)
         check("keyframe_min_interval_s", 0.0, 60.0)
         check("relocalise_after_lost_frames", 1, 1000)

@@ -95,6 +95,8 @@ class CoreStats:
     map_updates: int = 0
     init_failures: int = 0
     dropped_points: int = 0
+    fusion_priors: int = 0  # frames tracked from a fusion prior
+    keyframes_disagreeing: int = 0  # keyframe candidates withheld: the tracked pose disagreed with the filter
     last_error: str = ""
     stage_ms: dict[str, list[float]] = field(default_factory=dict)
 
@@ -184,7 +186,10 @@ class TrackerCore:
                 return self._lost_pose(t_sample_ns, frame_number), trail
         if self.state != "tracking" or not self.map.points:
             return self._lost_pose(t_sample_ns, frame_number), None
-        res = self.tracker.track(image, t_sample_ns, frame_number)
+        prior = self.fusion_prior(t_sample_ns)
+        res = self.tracker.track(image, t_sample_ns, frame_number, prior_T_world_cam=prior)
+        if prior is not None:
+            self.stats.fusion_priors += 1
         for k, v in res.timings.items():
             self.stats.stage_ms.setdefault(k, []).append(v)
         if res.quality == "lost":
@@ -199,9 +204,38 @@ class TrackerCore:
             self.store.pop(self._in_flight[0], None)
             self._in_flight = None
         if res.keyframe_wanted and self._in_flight is None:
-            candidate = self._candidate(res.T_world_cam, "auto", res)
+            if self._agrees_with_filter(res.T_world_cam, prior):
+                candidate = self._candidate(res.T_world_cam, "auto", res)
+            else:
+                self.stats.keyframes_disagreeing += 1
         self._last_pose = res
         return self._pose(res, t_sample_ns, frame_number), candidate
+
+    def fusion_prior(self, t_sample_ns: int) -> FloatArray | None:
+        """T_world_cam (the map's "world") at the frame's sample time from the fusion state in this map
+        (`FusionState.T_map_cam`, extrapolated with its velocity and yaw rate — the map is gravity-aligned, so
+        yaw is a turn about the map's z), or None: no fusion state in this map, or one too far away in time."""
+        st = self._fusion
+        max_age = self.tracker.config.fusion_prior_max_age_s
+        if st is None or max_age <= 0.0 or not st.T_map_cam or st.map_reset_counter != self.map.reset_counter:
+            return None
+        dt = (t_sample_ns - st.t_sample_ns) * 1e-9
+        if abs(dt) > max_age:
+            return None
+        T = np.array(st.T_map_cam, dtype=np.float64).reshape(4, 4)
+        T[:3, 3] += np.asarray(st.v_map_cam, dtype=np.float64) * dt
+        T[:3, :3] = rot_z(st.state.yaw_rate * dt) @ T[:3, :3]
+        return T
+
+    def _agrees_with_filter(self, T_world_cam: FloatArray, prior: FloatArray | None) -> bool:
+        """A keyframe candidate needs the filter's agreement (issue 6): while the filter fuses vision, the tracked
+        camera centre must lie within `keyframe_filter_agreement_m` of the fusion prior (through the map scale).
+        Without a prior or while the filter runs on navdata alone there is nothing to agree with: True."""
+        st = self._fusion
+        if prior is None or st is None or not st.vision_used:
+            return True
+        d_m = float(np.linalg.norm(T_world_cam[:3, 3] - prior[:3, 3])) * st.map_scale
+        return d_m <= self.tracker.config.keyframe_filter_agreement_m
 
     def _lost_pose(self, t_ns: int, frame_number: int) -> VisionPose:
         scale: Literal["none", "initialising"] = "initialising" if self.state in ("init1", "waiting_init") else "none"

@@ -4,7 +4,8 @@ Per frame (`Tracker.track`):
 
 1. Pyramid (2x2 box levels) and FAST corners per level (OpenCV FAST-9, non-maximum suppressed, no Shi-Tomasi
    scoring: the tracker only needs corner positions).
-2. Prior pose: `prior_T_world_cam` if given (the fusion prediction), else a decaying constant-velocity model from
+2. Prior pose: `prior_T_world_cam` if given (the fusion state in this map, core.py `fusion_prior`), then, as the
+   fallback when that prior does not track (a filter gone wrong), a decaying constant-velocity model from
    the last two tracked poses (the velocity twist is scaled by `velocity_decay_per_frame` per frame; no
    extrapolation across gaps above `max_prior_gap_s` or after a lost frame).
 3. Projection of every good map point (vectorised; arrays cached per map version): in front, inside the image with a
@@ -321,9 +322,14 @@ class Tracker:
                 < cfg.coarse_min_motion_per_frame
             )
             candidates.append((T_p, False, cfg.coarse_radius_px, not agree))
-        elif self.lost_frames == 0 or self.lost_frames < cfg.relocalise_after_lost_frames:
+        if self.lost_frames == 0 or self.lost_frames < cfg.relocalise_after_lost_frames:
+            # The motion model: the prior without a fusion prior, the fallback when the fusion prior fails.
             mp = small if small is not None else self._motion_prior(t_sample_ns)
-            if mp is not None:
+            if mp is not None and not (
+                prior_T_world_cam is not None
+                and _motion_magnitude(log_se3(candidates[0][0] @ inverse(mp)), self._scene_depth or 1.0)
+                < cfg.coarse_min_motion_per_frame
+            ):
                 candidates.append((mp, False, cfg.coarse_radius_px, small is None))
         reloc_ms = 0.0
         if self.lost_frames >= cfg.relocalise_after_lost_frames and self.map.keyframes:

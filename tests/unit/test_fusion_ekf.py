@@ -299,6 +299,37 @@ def test_a_new_map_is_aligned_onto_the_estimate_without_a_jump() -> None:
     assert core.filter.logic.tracking
 
 
+def test_the_state_is_published_in_the_visual_map_as_the_trackers_prior() -> None:
+    """`FusionState.T_map_cam` is the inverse of the vision measurement model: after a map reset (a new map frame,
+    rotated 1.2 rad and shifted) it equals the truth camera pose in that new map, to the filter's accuracy."""
+    from schemas.fusion_state import FusionState
+
+    before = FusionCore().state_at(T0)
+    assert before.map_reset_counter == -1 and before.T_map_cam == [] and before.v_map_cam == []
+    sc = scripted(6.0, map_reset_at=3.0)
+    core = run_core(sc.events)
+    st: FusionState = core.state_at(core.filter_time_ns())
+    assert st.map_reset_counter == 1
+    x = _truth(sc, core)
+    cfg = FusionConfig()
+    R_bc, t_bc = camera_mount(cfg)
+    map_T = np.eye(4)
+    map_T[:3, :3] = rotation_world_body(0.0, 0.0, 1.2)
+    map_T[:3, 3] = (3.0, -1.0, 0.5)
+    T_wb = np.eye(4)
+    T_wb[:3, :3] = rotation_world_body(x[m.ROLL], x[m.PITCH], x[m.YAW])
+    T_wb[:3, 3] = x[:3]
+    T_bc = np.eye(4)
+    T_bc[:3, :3], T_bc[:3, 3] = R_bc, t_bc
+    truth = map_T @ T_wb @ T_bc
+    T = np.array(st.T_map_cam).reshape(4, 4)
+    assert np.linalg.norm(T[:3, 3] - truth[:3, 3]) < 0.02
+    dR = T[:3, :3].T @ truth[:3, :3]
+    assert math.degrees(math.acos(min(1.0, (np.trace(dR) - 1.0) / 2.0))) < 1.0
+    v_truth = map_T[:3, :3] @ x[[m.VX, m.VY, m.VZ]]
+    assert np.linalg.norm(np.array(st.v_map_cam) - v_truth) < 0.05
+
+
 def test_state_before_any_navdata_is_flagged_lost() -> None:
     core = FusionCore()
     st = core.state_at(T0)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -144,3 +145,32 @@ def test_keyframe_requests_without_frames_or_during_init_are_refused(world) -> N
     up = _send(core.request_keyframe().candidate, mapper, core)
     assert up is not None and up.event == "init_failed" and up.message, up
     assert core.state == "no_map"
+
+
+def test_the_fusion_prior_is_the_filter_state_in_this_map_at_the_frame_time() -> None:
+    """`TrackerCore.fusion_prior`: `FusionState.T_map_cam` extrapolated to the frame's sample time with the state's
+    map velocity and yaw rate; none for another map or a state too far away in time. A keyframe candidate needs
+    the filter's agreement while it fuses vision."""
+    from schemas.fusion_state import FusionState
+    from schemas.geometry import StateVector
+
+    core = TrackerCore(CAM)
+    T = np.eye(4)
+    T[:3, 3] = (0.1, -0.2, 0.3)
+    st = FusionState(t_sample_ns=1_000_000_000, state=StateVector(yaw_rate=0.5), map_reset_counter=0,
+                     T_map_cam=T.ravel().tolist(), v_map_cam=[0.2, 0.0, -0.1], vision_used=True)  # fmt: skip
+    core.on_fusion(st)
+    P = core.fusion_prior(1_100_000_000)  # 0.1 s later
+    assert P is not None
+    assert np.allclose(P[:3, 3], (0.12, -0.2, 0.29))
+    assert math.isclose(math.atan2(P[1, 0], P[0, 0]), 0.05, abs_tol=1e-9)
+    assert core.fusion_prior(1_000_000_000 + 400_000_000) is None  # 0.4 s: too far
+    core.map.reset_counter = 1
+    assert core.fusion_prior(1_000_000_000) is None  # another map
+    core.map.reset_counter = 0
+    near, far = T.copy(), T.copy()
+    near[:3, 3] += (0.05, 0.0, 0.0)
+    far[:3, 3] += (0.15, 0.0, 0.0)
+    assert core._agrees_with_filter(near, T) and not core._agrees_with_filter(far, T)
+    core.on_fusion(msgspec.structs.replace(st, vision_used=False))
+    assert core._agrees_with_filter(far, T)  # navdata alone: nothing to agree with

@@ -129,6 +129,20 @@ def test_prior_from_fusion_is_used():
     assert r.quality == "good" and e_t < 3.0 and e_r < 0.1
 
 
+def test_a_wrong_fusion_prior_falls_back_to_the_motion_model():
+    """A filter 25 cm and 5 degrees off (a bad estimate): the tracker does not follow it into a lost frame, the
+    motion model it kept from the previous frames finds the pose."""
+    m = synthetic_map()
+    tracker = Tracker(m, CAMERA)
+    for k in range(4):
+        assert tracker.track(render(trajectory_pose(k), seed=300 + k), k * FRAME_NS, k).quality == "good"
+    T_true = trajectory_pose(4)
+    wrong = T_true @ exp_se3([0.25, -0.1, 0.1, 0.0, math.radians(5.0), 0.0])
+    r = tracker.track(render(T_true, seed=304), 4 * FRAME_NS, 4, prior_T_world_cam=wrong)
+    e_t, e_r = pose_error(r.T_world_cam, T_true)
+    assert r.quality == "good" and e_t < 3.0 and e_r < 0.1, (r.quality, e_t, e_r)
+
+
 def test_covered_camera_is_lost_and_the_relocaliser_recovers(tracked):
     _, tracker, _, _ = tracked
     t = (N_FRAMES + 1) * FRAME_NS
