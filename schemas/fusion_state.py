@@ -50,6 +50,9 @@ class FusionState(Message, frozen=True, kw_only=True):
         float, msgspec.Meta(ge=0, description="[m²/s⁴] variance of disturbance_y (0 with no estimate)")
     ] = 0.0
 
+    vision_refused: Annotated[
+        bool, doc("the filter refuses the current visual map: its motion disagrees with navdata's")
+    ] = False
     map_reset_counter: Annotated[
         int, msgspec.Meta(ge=-1, description="the vision/pose reset_counter T_map_cam refers to (-1: no map)")
     ] = -1

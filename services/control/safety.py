@@ -9,7 +9,8 @@ fusion state and navdata; the result says what overrides the running behaviour, 
 - `fence`: outside the geofence (radius about the world origin, height above the floor) while a flying mode is
            active → hover, then land (the controller does not police flights it is not making);
 - `hover`: no / stale navdata, no / stale fusion state → firmware hover (PCMD flag 0) whatever the mode;
-- `hover_vision`: position covariance above its bound, or vision lost longer than its bound → firmware hover for
+- `hover_vision`: position covariance above its bound, the visual map refused by fusion (its motion disagrees
+           with navdata), or vision lost longer than its bound → firmware hover for
            the modes that fly on vision (the map-initialisation manoeuvre flies on navdata and is exempt).
 
 Every reason is a sentence with the numbers, published as ControlStatus.hovering_reason. `geofence_refusal` checks
@@ -116,6 +117,8 @@ class Safety:
         trace = position_cov_trace(state)
         if trace > c.max_position_cov_trace_m2:
             hover_vision = f"position covariance trace {trace:.3f} m² > {c.max_position_cov_trace_m2:.3f} m²"
+        elif c.require_map and state.vision_refused:
+            hover_vision = "the visual map disagrees with navdata (fusion refused it): re-initialise the map"
         elif c.require_map:
             lost = self.vision_lost_for_s(now_ns, vision_grace_from_ns)
             if lost > c.max_vision_lost_s:

@@ -2,8 +2,9 @@
 
 Role: plain data. `FusionCore` (core.py) and everything below it take one `FusionConfig`; `dronestab fusion
 --config FILE.toml` and `dronestab fusion identify` (identify.py writes a `[fusion]` snippet) load and write it.
-Each field is declared with `_p(default, unit, low, high, source, doc)`; `__post_init__` checks every range, so a
-bad value fails at construction with its unit in the message. `FusionConfig.describe()` lists them all.
+Each field is declared with `_p(default, unit, low, high, source, doc)` (dronestab/tunables.py `tunable`);
+`__post_init__` checks every range (`check_tunables`), so a bad value fails at construction with its unit in the
+message. `FusionConfig.describe()` lists them all.
 
 Sources:
 - [tum]     tum_ardrone's identified model and filter settings (`shared/reference/ANCHORS.md`): c1..c8 = 0.58, 17.5,
@@ -35,9 +36,11 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
+
+from dronestab.tunables import check_tunables, choice, tunable
 
 DEG = math.pi / 180.0  # [rad per degree]
 GRAVITY_M_S2 = 9.80665  # [m/s²] standard gravity [physics]
@@ -50,12 +53,12 @@ class FusionConfigError(ValueError):
 
 def _p(default: float, unit: str, low: float, high: float, source: str, doc: str) -> Any:
     """A numeric tunable: default, unit, closed range [low, high], source tag and one line of meaning."""
-    return field(default=default, metadata={"unit": unit, "low": low, "high": high, "source": source, "doc": doc})
+    return tunable(default, unit, low, high, source=source, doc=doc)
 
 
 def _flag(default: object, choices: tuple[object, ...], source: str, doc: str) -> Any:
     """A discrete tunable (bool or a string choice)."""
-    return field(default=default, metadata={"choices": choices, "source": source, "doc": doc})
+    return choice(default, choices, source, doc)
 
 
 @dataclass(frozen=True)
@@ -282,6 +285,22 @@ class FusionConfig:
         "[estimate] 0.5 s at 30 Hz",
         "while lost, this many consecutive good poses all outside the gate re-base the pose on vision",
     )
+    map_check: bool = _flag(
+        True, (True, False), "[estimate]", "refuse a visual map whose motion disagrees with navdata (consistency.py)"
+    )
+    map_check_window_s: float = _p(
+        1.5, "s", 0.3, 10.0, "[estimate]", "map check: vision and navdata displacements compared over this long"
+    )
+    map_check_step_s: float = _p(0.5, "s", 0.05, 5.0, "[estimate]", "map check: one comparison per this much time")
+    map_check_abs_tolerance_m: float = _p(
+        0.20, "m", 0.02, 5.0, "[estimate] navdata bias 0.03 m/s + noise", "map check: disagreement always allowed"
+    )
+    map_check_rel_tolerance: float = _p(
+        0.5, "-", 0.0, 2.0, "[estimate] optical-flow scale error", "map check: plus this fraction of the displacement"
+    )
+    map_check_windows: int = _p(
+        3, "windows", 1, 100, "[estimate] ≈ 2.5 s", "map check: consecutive failing comparisons that refuse the map"
+    )
     camera_forward_m: float = _p(0.10, "m", -0.5, 0.5, "[sim] CameraMountConfig", "front camera ahead of the body")
     camera_up_m: float = _p(0.0, "m", -0.5, 0.5, "[sim]", "front camera above the body reference point")
     camera_pitch_down_rad: float = _p(0.0, "rad", -0.5, 0.5, "[sim]", "optical axis pitched down from body x")
@@ -355,25 +374,7 @@ class FusionConfig:
     scale_max_pairs: int = _p(200, "pairs", 2, 100000, "[estimate]", "oldest pairs beyond this are forgotten")
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            meta = f.metadata
-            if "choices" in meta:
-                if value not in meta["choices"] or type(value) is not type(f.default):
-                    raise FusionConfigError(f"fusion.{f.name} = {value!r} must be one of {meta['choices']}")
-                continue
-            integer = isinstance(f.default, int)
-            if (
-                isinstance(value, bool)
-                or not isinstance(value, int | float)
-                or (integer and not isinstance(value, int))
-            ):
-                raise FusionConfigError(
-                    f"fusion.{f.name} = {value!r} must be {'an integer' if integer else 'a number'}"
-                )
-            lo, hi, unit = meta["low"], meta["high"], meta["unit"]
-            if not (math.isfinite(value) and lo <= value <= hi):
-                raise FusionConfigError(f"fusion.{f.name} = {value!r} {unit} is outside [{lo}, {hi}] {unit}")
+        check_tunables(self, FusionConfigError, "fusion")
         if self.scale_interval_max_s < self.scale_interval_min_s:
             raise FusionConfigError("fusion.scale_interval_max_s < scale_interval_min_s")
         if self.buffer_length_s < 2.0 * self.vision_delay_nominal_s:

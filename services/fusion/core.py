@@ -32,6 +32,7 @@ from schemas.vision_pose import VisionPose
 from services.fusion import model as m
 from services.fusion.buffer import CommandBuffer, DelayedFusion, predict_mean
 from services.fusion.config import FusionConfig
+from services.fusion.consistency import MapConsistency
 from services.fusion.ekf import FusionFilter, NavSample, VisionSample, camera_mount
 from services.fusion.model import Array, Command
 from services.fusion.scale import ScaleEstimator
@@ -116,6 +117,8 @@ class FusionCore:
         self.filter = FusionFilter(cfg, self.commands)
         self.delayed = DelayedFusion(cfg, self.filter, self.commands)
         self.scale = ScaleEstimator(cfg, camera_mount(cfg)[1])
+        self.consistency = MapConsistency(cfg)
+        self.filter.refused_maps = self.consistency.refused
         self.ages = Ages()
         self._R_bc = camera_mount(cfg)[0]
         self._scale_map: int | None = None
@@ -145,12 +148,14 @@ class FusionCore:
         self._age(self.ages.navdata_ms, msg.t_sample_ns, receipt_ns if receipt_ns is not None else msg.t_pub_ns)
         s = nav_sample(msg)
         added = self.delayed.add_navdata(s)
-        if not self._finite() or not added or not self.config.scale_estimation:
+        if not self._finite() or not added:
             return
         x = self.filter.x
         psi = s.yaw - float(x[m.YAW_OFFSET])
         c, sn = math.cos(psi), math.sin(psi)
-        if s.flying and s.altitude > 0.0:
+        if self.config.map_check:
+            self.consistency.add_navdata(s.t_ns, c * s.vx - sn * s.vy, sn * s.vx + c * s.vy, s.flying)
+        if self.config.scale_estimation and s.flying and s.altitude > 0.0:
             epoch = self.filter.logic.counters.floor_steps
             self.scale.add_navdata(s.t_ns, c * s.vx - sn * s.vy, sn * s.vx + c * s.vy, s.altitude, epoch)
 
@@ -163,6 +168,11 @@ class FusionCore:
             return
         L = self.filter.logic
         cfg = self.config
+        if cfg.map_check and s.quality == "good" and L.tracking and s.reset_counter == L.map_reset_counter:
+            z, _ = self.filter.vision_measurement(s)
+            if self.consistency.add_vision(s.t_ns, float(z[0]), float(z[1]), s.reset_counter):
+                log.error("fusion: %s: refusing it, running on navdata alone", self.consistency.reason)
+                L.tracking = False
         if not cfg.scale_estimation or s.quality != "good" or not L.tracking:
             return
         if cfg.scale_trust_metric and msg.scale_status == "metric":
@@ -187,6 +197,7 @@ class FusionCore:
         self.filter.logic.reset_counter = old.reset_counter + 1
         self.filter.logic.scale = old.scale
         self.delayed = DelayedFusion(self.config, self.filter, commands)
+        self.filter.refused_maps = self.consistency.refused
         self.restarts += 1
         return False
 
@@ -245,6 +256,7 @@ class FusionCore:
             disturbance_var_x=var_dx,
             disturbance_var_y=var_dy,
             map_reset_counter=map_rc,
+            vision_refused=L.map_reset_counter is not None and L.map_reset_counter in f.refused_maps,
             T_map_cam=T_map_cam,
             v_map_cam=v_map_cam,
         )
@@ -280,4 +292,5 @@ class FusionCore:
             "vision_age_ms": Ages.median(self.ages.vision_ms),
             "map_scale": L.scale,
             "scale_pairs": len(self.scale.pairs),
+            "map_refused": self.consistency.reason,
         }

@@ -88,6 +88,7 @@ class Counters:
     vision_resets: int = 0
     vision_inflations: int = 0
     map_alignments: int = 0
+    vision_refused: int = 0  # poses of a map the consistency check refused (consistency.py)
     yaw_jumps: int = 0
     floor_steps: int = 0
 
@@ -178,6 +179,9 @@ class FusionFilter:
         self._timeout_ns = round(cfg.vision_lost_timeout_s * 1e9)
         self._alt_hold_ns = round(cfg.altitude_hold_max_s * 1e9)
         self.last_innovation: dict[str, float] = {}
+        # reset_counters of visual maps refused by the consistency check (core.py owns it; not part of a
+        # snapshot, so a replay after a rewind refuses them too)
+        self.refused_maps: set[int] = set()
 
     # --- snapshots ------------------------------------------------------------------------------------------
     def snapshot(self) -> Snapshot:
@@ -446,6 +450,11 @@ class FusionFilter:
         if s.quality == "lost":
             L.tracking = False
             L.consistent = 0
+            return
+        if s.reset_counter in self.refused_maps:
+            L.tracking = False
+            L.consistent = 0
+            L.counters.vision_refused += 1
             return
         if s.reset_counter != L.map_reset_counter:
             L.map_reset_counter = s.reset_counter
