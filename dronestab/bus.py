@@ -2,7 +2,7 @@
 
 Defaults keep every session on loopback: multicast and gossip scouting off, explicit endpoints only (the router
 `dronestab router` listens on tcp/127.0.0.1:7447 and every service connects to it), lease 1 s so a dead process's
-liveliness token vanishes within about a second. `--mode`, `--connect`, `--listen` and `--config FILE.json5`
+liveliness token vanishes within about a second. `--mode`, `--connect`, `--listen` and `--zenoh-config FILE.json5`
 override them.
 
 Why services default to *client* mode and not peer mode: with zenoh 1.10, peers attached to a router exchange no
@@ -34,6 +34,7 @@ from typing import Generic, Literal, TypeVar
 import msgspec
 import zenoh
 
+from dronestab.tunables import check_tunables, tunable
 from schemas import codec, topics
 from schemas.base import Message, now_ns
 from schemas.ops import OpsReply, OpsRequest
@@ -60,7 +61,9 @@ class BusOptions:
     connect: tuple[str, ...] = (DEFAULT_ROUTER_ENDPOINT,)
     listen: tuple[str, ...] = ()
     config_file: Path | None = None  # a zenoh JSON5 config applied first; the fields above override it
-    lease_ms: int = 1000  # [ms] 100-60000: link lease; liveliness of a dead peer ends after about this long
+    lease_ms: int = tunable(1000, "ms", 100, 60000)  # link lease; liveliness of a dead peer ends after about this long
+    secure_dir: Path | None = None  # the secure profile: a `dronestab certs` folder (TLS + mTLS, dronestab/security.py)
+    identity: str | None = None  # with secure_dir: whose certificate (`link`, `operator`, ...; a router is `router`)
 
     def __post_init__(self) -> None:
         if self.mode not in ("peer", "client", "router"):
@@ -68,10 +71,20 @@ class BusOptions:
         for ep in (*self.connect, *self.listen):
             if not _ENDPOINT.match(ep):
                 raise BusError(f"bad Zenoh endpoint {ep!r}: expected e.g. tcp/127.0.0.1:7447")
-        if not 100 <= self.lease_ms <= 60000:
-            raise BusError(f"lease_ms must be in [100, 60000] ms, got {self.lease_ms}")
+        check_tunables(self, BusError, "bus")
         if self.config_file is not None and not Path(self.config_file).is_file():
             raise BusError(f"Zenoh config file {self.config_file} does not exist")
+        if (self.secure_dir is None) != (self.identity is None):
+            raise BusError("--secure DIR and --identity NAME go together")
+        if self.secure_dir is not None:
+            from dronestab import security
+
+            try:
+                security.secure_files(self.secure_dir, self.identity or "")
+                for ep in (*self.connect, *self.listen):
+                    security.to_tls(ep)
+            except security.SecurityError as exc:
+                raise BusError(str(exc)) from exc
 
 
 def make_config(opts: BusOptions) -> zenoh.Config:
@@ -89,7 +102,24 @@ def make_config(opts: BusOptions) -> zenoh.Config:
     conf.insert_json5("connect/exit_on_failure", json.dumps({"router": False, "peer": False, "client": False}))
     conf.insert_json5("connect/timeout_ms", json.dumps({"router": -1, "peer": -1, "client": -1}))
     conf.insert_json5("timestamping/enabled", json.dumps({"router": False, "peer": False, "client": False}))
+    if opts.secure_dir is not None and opts.identity is not None:
+        _make_secure(conf, opts)
     return conf
+
+
+def _make_secure(conf: zenoh.Config, opts: BusOptions) -> None:
+    """The secure profile on top of the loopback defaults: TLS endpoints only, this identity's certificate both
+    ways, and on a router the access-control policy of dronestab/security.py."""
+    from dronestab import security
+
+    files = security.secure_files(opts.secure_dir, opts.identity)  # type: ignore[arg-type]
+    conf.insert_json5("transport/link/protocols", json.dumps(["tls"]))
+    conf.insert_json5("connect/endpoints", json.dumps([security.to_tls(ep) for ep in opts.connect]))
+    conf.insert_json5("listen/endpoints", json.dumps([security.to_tls(ep) for ep in opts.listen]))
+    for name, value in security.tls_settings(files).items():
+        conf.insert_json5(f"transport/link/tls/{name}", json.dumps(value))
+    if opts.mode == "router":
+        conf.insert_json5("access_control", security.access_control_json())
 
 
 @dataclass
@@ -392,9 +422,14 @@ class Bus:
 
 
 @contextmanager
-def open_router(listen: tuple[str, ...] = (DEFAULT_ROUTER_ENDPOINT,), lease_ms: int = 1000) -> Iterator[zenoh.Session]:
-    """A router-mode session (what `dronestab router` runs; tests run one in process on a free port)."""
-    opts = BusOptions(mode="router", connect=(), listen=listen, lease_ms=lease_ms)
+def open_router(
+    listen: tuple[str, ...] = (DEFAULT_ROUTER_ENDPOINT,), lease_ms: int = 1000, secure_dir: Path | None = None
+) -> Iterator[zenoh.Session]:
+    """A router-mode session (what `dronestab router` runs; tests run one in process on a free port). With
+    `secure_dir`: TLS with mutual authentication as identity `router`, and the access-control policy."""
+    identity = "router" if secure_dir is not None else None
+    opts = BusOptions(mode="router", connect=(), listen=listen, lease_ms=lease_ms, secure_dir=secure_dir,
+                      identity=identity)  # fmt: skip
     session = zenoh.open(make_config(opts))
     try:
         yield session

@@ -14,6 +14,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 log = logging.getLogger("dronestab")
 
@@ -28,19 +29,69 @@ def _add_bus_args(p: argparse.ArgumentParser) -> None:
         help="Zenoh endpoint to connect to (repeatable; default tcp/127.0.0.1:7447, the router)",
     )
     g.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh endpoint to listen on (repeatable)")
-    g.add_argument("--mode", choices=("client", "peer"), default="client", help="Zenoh session mode")
-    g.add_argument("--config", type=Path, metavar="FILE.json5", help="Zenoh config file (flags override it)")
+    g.add_argument("--mode", choices=("client", "peer"), help="Zenoh session mode (default client)")
+    g.add_argument(
+        "--config",
+        type=Path,
+        metavar="FILE.toml",
+        help="deployment file (`dronestab config`): this command's sections; flags override it "
+        "(a .json5/.json file is still taken as the Zenoh config, as --zenoh-config)",
+    )
+    g.add_argument("--zenoh-config", type=Path, metavar="FILE.json5", help="Zenoh config file (flags override it)")
+    g.add_argument("--secure", type=Path, metavar="DIR", help="secure profile: TLS + mTLS with `dronestab certs DIR`")
+    g.add_argument("--identity", metavar="NAME", help="with --secure: whose certificate (default: this command's role)")
 
 
 def _bus_options(args: argparse.Namespace) -> object:
-    from dronestab.bus import DEFAULT_ROUTER_ENDPOINT, BusOptions
+    from dronestab.bus import DEFAULT_ROUTER_ENDPOINT, BusError, BusOptions
+    from dronestab.security import DEFAULT_IDENTITY
 
+    secure, identity, command = getattr(args, "secure", None), getattr(args, "identity", None), args.command
+    if secure is not None:
+        identity = identity or DEFAULT_IDENTITY.get(command)
+        if identity is None:
+            raise BusError(f"--secure: `dronestab {command}` has no role of its own: pass --identity NAME")
+    elif identity is not None:
+        raise BusError("--identity needs --secure DIR")
+    base = _deployment(args).bus  # [bus] of --config FILE.toml (the defaults without one); flags override it
     return BusOptions(
-        mode=args.mode,
-        connect=tuple(args.connect or (DEFAULT_ROUTER_ENDPOINT,)),
-        listen=tuple(args.listen or ()),
-        config_file=args.config,
+        mode=args.mode or base.mode,
+        connect=tuple(args.connect or base.connect or (DEFAULT_ROUTER_ENDPOINT,)),
+        listen=tuple(args.listen or base.listen),
+        config_file=_zenoh_config(args) or base.config_file,
+        lease_ms=base.lease_ms,
+        secure_dir=secure,
+        identity=identity,
     )
+
+
+def _deployment(args: argparse.Namespace) -> Any:
+    """The deployment file of `--config FILE.toml` (dronestab/config.py), loaded and checked once per command;
+    the defaults without one. A bad file raises ConfigErrors (every problem), before any bus is opened."""
+    loaded = getattr(args, "_deployment", None)
+    if loaded is None:
+        from dronestab import config
+
+        path = getattr(args, "config", None)
+        if path is not None and Path(path).suffix in (".json5", ".json"):
+            path = None  # the Zenoh config, by its old name (_zenoh_config)
+        loaded = config.load(path).deployment if path is not None else config.Deployment()
+        args._deployment = loaded
+    return loaded
+
+
+def _zenoh_config(args: argparse.Namespace) -> Path | None:
+    """--zenoh-config FILE.json5, or --config FILE.json5 (its name before the deployment file existed)."""
+    path = getattr(args, "config", None)
+    legacy = path if path is not None and Path(path).suffix in (".json5", ".json") else None
+    return getattr(args, "zenoh_config", None) or legacy
+
+
+def _given(base: Any, **flags: Any) -> Any:
+    """`base` (a config dataclass) with the command-line flags that were given (None: not given)."""
+    import dataclasses
+
+    return dataclasses.replace(base, **{k: v for k, v in flags.items() if v is not None})
 
 
 def _stop_event() -> threading.Event:
@@ -64,12 +115,13 @@ def cmd_link(args: argparse.Namespace) -> int:
         return cmd_mock_link(args)
     if args.lockstep:
         raise ValueError("--lockstep needs --mock SCENE")
-    cfg = LinkConfig(
+    cfg: LinkConfig = _given(
+        _deployment(args).link,
         drone_address=args.drone,
         navdata_port=args.navdata_port,
         at_port=args.at_port,
         video_port=args.video_port,
-        video_enabled=not args.no_video,
+        video_enabled=False if args.no_video else None,
         navdata_mode=args.navdata_mode,
         command_timeout_ms=args.command_timeout_ms,
         send_rate_hz=args.send_rate_hz,
@@ -84,8 +136,9 @@ def cmd_mock_link(args: argparse.Namespace) -> int:
     from services.link.config import LinkConfig
     from services.link.mock import SERVICE_NAME, MockOptions, run_mock_link
 
-    cfg = LinkConfig(
-        video_enabled=not args.no_video,
+    cfg: LinkConfig = _given(
+        _deployment(args).link,
+        video_enabled=False if args.no_video else None,
         navdata_mode=args.navdata_mode,
         command_timeout_ms=args.command_timeout_ms,
         send_rate_hz=args.send_rate_hz,
@@ -115,19 +168,21 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from dronestab.bus import Bus
     from services.sim.service import SERVICE_NAME, SimOptions, run_sim
 
-    opts = SimOptions(
+    opts: SimOptions = _given(
+        _deployment(args).sim,
         scene=args.scene,
         address=args.address,
         seed=args.seed,
         wind_mean_mps=args.wind,
         scenario=args.scenario,
         truth_file=args.truth_file,
-        video=not args.no_video,
-        network_jitter_s=args.jitter_ms / 1000.0,
+        video=False if args.no_video else None,
+        network_jitter_s=None if args.jitter_ms is None else args.jitter_ms / 1000.0,
         navdata_loss=args.navdata_loss,
         at_loss=args.at_loss,
-        oracle_vision=args.oracle_vision,
+        oracle_vision=True if args.oracle_vision else None,
         battery_pct=args.battery,
+        fault_log=args.fault_log,
     )
     stop = _stop_event()
     with Bus.open(_bus_options(args), args.drone_id, SERVICE_NAME) as bus:  # type: ignore[arg-type]
@@ -135,18 +190,18 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 
 def cmd_control(args: argparse.Namespace) -> int:
-    import dataclasses
-
     from dronestab.bus import Bus
-    from services.control.config import ControlConfig, SafetyConfig
+    from services.control.config import ControlConfig
     from services.control.service import SERVICE_NAME, run_control
 
-    safety = SafetyConfig(
-        require_map=not args.no_require_map,
+    base: ControlConfig = _deployment(args).control
+    safety = _given(
+        base.safety,
+        require_map=False if args.no_require_map else None,
         geofence_radius_m=args.geofence_radius,
         geofence_altitude_m=args.geofence_altitude,
     )
-    cfg = dataclasses.replace(ControlConfig(), rate_hz=args.rate_hz, safety=safety)
+    cfg: ControlConfig = _given(base, rate_hz=args.rate_hz, safety=safety)
     stop = _stop_event()
     with Bus.open(_bus_options(args), args.drone_id, SERVICE_NAME) as bus:  # type: ignore[arg-type]
         return int(run_control(cfg, bus, duration_s=args.duration, stop=stop))
@@ -216,7 +271,11 @@ def cmd_up(args: argparse.Namespace) -> int:
         if args.hold is not None:
             mission_argv += ["--hold-s", str(args.hold)]
         specs.append(ServiceSpec("mission", dronestab_argv(*mission_argv), restart=False, ends_run=True))
-    sup = Supervisor(specs, router_listen=listen, connect=connect, drone_id=args.drone_id, run_dir=run_dir)
+    if args.config is not None:  # checked here (every error, before anything starts), then read by every service
+        _deployment(args)
+        specs = [_with_config(spec, args.config) for spec in specs]
+    sup = Supervisor(specs, router_listen=listen, connect=connect, drone_id=args.drone_id, run_dir=run_dir,
+                     secure_dir=args.secure)  # fmt: skip
 
     def handler(signum: int, frame: object) -> None:
         sup.stop_requested.set()
@@ -224,6 +283,48 @@ def cmd_up(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
     return sup.run(duration_s=args.duration)
+
+
+def _with_config(spec: Any, path: Path) -> Any:
+    """A supervisor ServiceSpec of a dronestab command with `--config FILE` added (other commands unchanged)."""
+    import dataclasses
+
+    from services.supervisor.supervisor import dronestab_argv
+
+    prefix = dronestab_argv()
+    if tuple(spec.argv[: len(prefix)]) != prefix:
+        return spec
+    return dataclasses.replace(spec, argv=(*spec.argv, "--config", str(Path(path).resolve())))
+
+
+def cmd_config(args: argparse.Namespace) -> int:
+    from dronestab import config
+
+    if args.config_command == "check":
+        problems = config.check(args.file)
+        for line in problems:
+            print(line, file=sys.stderr)
+        if problems:
+            print(f"{args.file}: {len(problems)} problem(s)", file=sys.stderr)
+            return 1
+        print(f"{args.file}: ok")
+        return 0
+    if args.config_command == "init":
+        if args.file.exists() and not args.force:
+            print(f"dronestab config init: {args.file} exists (--force to overwrite)", file=sys.stderr)
+            return 2
+        args.file.parent.mkdir(parents=True, exist_ok=True)
+        args.file.write_text(config.render())
+        print(f"wrote {args.file}: every tunable with its default, unit and range")
+        return 0
+    try:
+        loaded = config.load(args.file, args.set or ())
+    except ValueError as exc:  # ConfigErrors: every problem, one per line
+        for line in str(exc).splitlines():
+            print(line, file=sys.stderr)
+        return 1
+    sys.stdout.write(config.show_json(loaded) if args.json else config.show_text(loaded))
+    return 0
 
 
 def cmd_mission(args: argparse.Namespace) -> int:
@@ -260,12 +361,19 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return int(hold.main_args(args))
 
 
+def cmd_eval_faults(args: argparse.Namespace) -> int:
+    from services.eval import faults
+
+    return int(faults.main_args(args))
+
+
 def cmd_fusion(args: argparse.Namespace) -> int:
     from dronestab.bus import Bus
     from services.fusion.config import FusionConfig
     from services.fusion.service import SERVICE_NAME, run_fusion
 
-    cfg = FusionConfig.from_toml(args.fusion_config) if args.fusion_config else FusionConfig()
+    base: FusionConfig = _deployment(args).fusion  # [fusion] of --config; --fusion-config FILE.toml over it
+    cfg = FusionConfig.from_toml(args.fusion_config, base) if args.fusion_config else base
     stop = _stop_event()
     with Bus.open(_bus_options(args), args.drone_id, SERVICE_NAME) as bus:  # type: ignore[arg-type]
         return run_fusion(cfg, bus, duration_s=args.duration, stop=stop)
@@ -282,19 +390,27 @@ def cmd_vision(args: argparse.Namespace) -> int:
         print(f"dronestab vision: {e}", file=sys.stderr)
         return 2
     mapper = None if args.no_mapper else mapper_argv_for(tuple(args.connect or ()), args.drone_id)
+    if mapper is not None and args.secure is not None:  # the mapper joins the bus as this process did
+        mapper += ["--secure", str(args.secure), *(["--identity", args.identity] if args.identity else [])]
     if mapper is not None and args.camera is not None:
         mapper += ["--camera", str(args.camera), "--camera-model", args.camera_model]
+    if mapper is not None and args.config is not None:  # the mapper reads the same deployment file
+        mapper += ["--config", str(args.config)]
+    if mapper is not None and args.zenoh_config is not None:
+        mapper += ["--zenoh-config", str(args.zenoh_config)]
+    tracker = _deployment(args).tracker
     stop = _stop_event()
     with Bus.open(opts, args.drone_id, SERVICE_NAME) as bus:  # type: ignore[arg-type]
-        return run_vision(bus, duration_s=args.duration, stop=stop, mapper_argv=mapper, camera=camera)
+        return run_vision(
+            bus, duration_s=args.duration, stop=stop, mapper_argv=mapper, camera=camera, tracker_config=tracker
+        )
 
 
 def _vision_camera(args: argparse.Namespace) -> object:
-    """The front camera: the AR.Drone 2's FOV calibration, or a `dronestab vision calibrate` file."""
-    from services.vision.camera import FovCamera
-
+    """The front camera: `--camera FILE` (a `dronestab vision calibrate` file), else [vision.camera] of the
+    deployment file (by default the AR.Drone 2's FOV calibration)."""
     if args.camera is None:
-        return FovCamera.ardrone2_front()
+        return _deployment(args).camera.build()
     from services.vision.calibrate import load_calibration
 
     return load_calibration(args.camera, fov=args.camera_model == "fov")
@@ -311,7 +427,16 @@ def cmd_vision_mapper(args: argparse.Namespace) -> int:
         return 2
     stop = _stop_event()
     with Bus.open(_bus_options(args), args.drone_id, MAPPER_NAME) as bus:  # type: ignore[arg-type]
-        return run_mapper(bus, duration_s=args.duration, stop=stop, watch_parent=args.watch_parent, camera=camera)
+        d = _deployment(args)
+        return run_mapper(
+            bus,
+            duration_s=args.duration,
+            stop=stop,
+            watch_parent=args.watch_parent,
+            camera=camera,
+            mapper_config=d.mapper,
+            init_config=d.vision_init,
+        )
 
 
 def cmd_vision_calibrate(args: argparse.Namespace) -> int:
@@ -341,10 +466,25 @@ def cmd_router(args: argparse.Namespace) -> int:
 
     stop = _stop_event()
     listen = tuple(args.listen or ("tcp/127.0.0.1:7447",))
-    with open_router(listen):
-        log.info("router listening on %s", ", ".join(listen))
+    with open_router(listen, secure_dir=args.secure):
+        how = f" (TLS, mTLS, access control; certificates in {args.secure})" if args.secure else ""
+        log.info("router listening on %s%s", ", ".join(listen), how)
         while not stop.wait(1.0):
             pass
+    return 0
+
+
+def cmd_certs(args: argparse.Namespace) -> int:
+    from dronestab.certs import DEFAULT_SERVICES, CertError, make_certs
+
+    try:
+        files = make_certs(args.dir, tuple(args.services or DEFAULT_SERVICES), args.operators, args.days, args.force)
+    except CertError as e:
+        print(f"dronestab certs: {e}", file=sys.stderr)
+        return 2
+    names = sorted(f.stem for f in files if f.suffix == ".crt" and f.stem != "ca")
+    print(f"wrote a CA and {len(names)} identities to {args.dir}: {', '.join(names)}")
+    print(f"keep {args.dir / 'ca.key'} offline once done; run `dronestab router --secure {args.dir}`")
     return 0
 
 
@@ -383,11 +523,24 @@ def cmd_bench(args: argparse.Namespace) -> int:
     raise SystemExit(f"unknown benchmark {args.what}")
 
 
+def cmd_docs(args: argparse.Namespace) -> int:
+    from dronestab.docgen.build import main as docs_main
+
+    return docs_main(args.check, sys.stdout)
+
+
 def cmd_view(args: argparse.Namespace) -> int:
     from dronestab.bus import Bus
     from services.viewer.bridge import SERVICE_NAME, Sinks, ViewerConfig, run_viewer
 
-    sinks = Sinks(save=args.save, serve=args.serve, serve_port=args.serve_port, spawn=args.spawn)
+    sinks = Sinks(
+        save=args.save,
+        serve=args.serve,
+        serve_port=args.serve_port,
+        spawn=args.spawn,
+        web=args.web,
+        web_port=args.web_port,
+    )
     cfg = ViewerConfig(video=args.video)
     stop = _stop_event()
     with Bus.open(_bus_options(args), args.drone_id, SERVICE_NAME) as bus:  # type: ignore[arg-type]
@@ -432,6 +585,71 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return run_replay(cfg, _bus_options(args), stop, sys.stdout)  # type: ignore[arg-type]
 
 
+def cmd_bus(args: argparse.Namespace) -> int:
+    from dronestab.bus import Bus
+    from services.ops import buscli, businfo
+
+    try:
+        if args.verb == "schema":
+            return buscli.run_schema(args.type, sys.stdout)
+        if args.verb == "list":
+            drone_id, key = args.drone_id, "**"
+        else:
+            drone_id, key = businfo.resolve_key(args.key, args.drone_id)
+    except businfo.BusInfoError as e:
+        print(f"dronestab bus {args.verb}: {e}", file=sys.stderr)
+        return 2
+    stop = _stop_event()
+    with Bus.open(_bus_options(args), drone_id, f"bus-{os.getpid()}", wait_s=3.0) as bus:  # type: ignore[arg-type]
+        if args.verb == "list":
+            return buscli.run_list(bus, args.window or businfo.DEFAULT_LIST_WINDOW_S, sys.stdout)
+        if args.verb == "hz":
+            return buscli.run_hz(bus, key, sys.stdout, window_s=args.window or businfo.DEFAULT_HZ_WINDOW_S,
+                                 reports=args.count, duration_s=args.duration, stop=stop)  # fmt: skip
+        count = 1 if args.once else args.count
+        timeout = args.timeout if args.timeout is not None else (10.0 if count is not None else None)
+        return buscli.run_echo(bus, key, sys.stdout, as_json=args.json, count=count, timeout_s=timeout,
+                               max_items=args.max_items, stop=stop)  # fmt: skip
+
+
+def cmd_alive(args: argparse.Namespace) -> int:
+    from dronestab.bus import Bus
+    from services.ops import buscli
+
+    stop = _stop_event()
+    with Bus.open(_bus_options(args), args.drone_id, f"alive-{os.getpid()}", wait_s=3.0) as bus:  # type: ignore[arg-type]
+        return buscli.run_alive(bus, sys.stdout, watch_s=args.watch, stop=stop)
+
+
+def _add_bus_introspection(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """`dronestab bus list|echo|hz|schema` and `dronestab alive` (services/ops/buscli.py, businfo.py)."""
+    bus_p = sub.add_parser("bus", help="bus introspection, like rostopic: list, echo, hz, schema")
+    verbs = bus_p.add_subparsers(dest="verb", metavar="VERB", required=True)
+    lst = verbs.add_parser("list", help="every live key: type, publisher, rate, data age, message size")
+    lst.add_argument("--window", type=float, metavar="S", help="[s] how long to listen (default 2)")
+    echo = verbs.add_parser("echo", help="decoded messages as text or JSON lines (big byte/array fields summarised)")
+    echo.add_argument("key", metavar="KEY", help="e.g. link/navdata (wildcards: 'link/*')")
+    echo.add_argument("--once", action="store_true", help="print one message and exit")
+    echo.add_argument("--count", type=int, metavar="N", help="print N messages and exit")
+    echo.add_argument("--json", action="store_true", help='one JSON object per line: {"key","type","t_recv_ns","msg"}')
+    echo.add_argument("--timeout", type=float, metavar="S", help="[s] fail if none arrives (10 with --once)")
+    echo.add_argument("--max-items", type=int, default=16, metavar="N", help="summarise longer lists (16)")
+    hz = verbs.add_parser("hz", help="rate, jitter (inter-arrival std/max) and data age (now - t_sample), every second")
+    hz.add_argument("key", metavar="KEY", help="e.g. link/navdata (wildcards: 'link/*')")
+    hz.add_argument("--window", type=float, metavar="S", help="[s] sliding window of the statistics (default 5)")
+    hz.add_argument("--count", type=int, metavar="N", help="stop after N reports")
+    hz.add_argument("--duration", type=float, metavar="S", help="[s] stop after this long")
+    sch = verbs.add_parser("schema", help="a message definition: fields, types, units, frames, ranges (no bus)")
+    sch.add_argument("type", metavar="TYPE", help="message type (FusionState) or key (fusion/state)")
+    for vp in (lst, echo, hz, sch):
+        _add_bus_args(vp)
+        vp.set_defaults(func=cmd_bus)
+    alive = sub.add_parser("alive", help="which services are up (liveliness tokens), since when, restarts seen")
+    alive.add_argument("--watch", type=float, default=0.0, metavar="S", help="[s] follow the tokens this long")
+    _add_bus_args(alive)
+    alive.set_defaults(func=cmd_alive)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from services.ops.mission import MISSIONS
 
@@ -440,21 +658,20 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
     link = sub.add_parser("link", help="the AR.Drone 2 link service (AT, navdata, video) / inspect captures")
-    link.add_argument("--drone", default="192.168.1.1", help="drone IPv4 address (default 192.168.1.1)")
-    link.add_argument("--navdata-port", type=int, default=5554)
-    link.add_argument("--at-port", type=int, default=5556)
-    link.add_argument("--video-port", type=int, default=5555)
+    link.add_argument("--drone", help="drone IPv4 address (default 192.168.1.1)")
+    link.add_argument("--navdata-port", type=int, help="UDP (default 5554)")
+    link.add_argument("--at-port", type=int, help="UDP (default 5556)")
+    link.add_argument("--video-port", type=int, help="TCP (default 5555)")
     link.add_argument("--no-video", action="store_true", help="do not open the TCP video stream")
     link.add_argument(
-        "--navdata-mode", choices=("demo", "full"), default="demo", help="demo ~15 Hz or full ~200 Hz with raw sensors"
+        "--navdata-mode", choices=("demo", "full"), help="demo ~15 Hz (default) or full ~200 Hz with raw sensors"
     )
     link.add_argument(
         "--command-timeout-ms",
         type=float,
-        default=150.0,
         help="[ms] an older control/command becomes hover (default 150)",
     )
-    link.add_argument("--send-rate-hz", type=float, default=30.0, help="[Hz] AT sender rate (default 30)")
+    link.add_argument("--send-rate-hz", type=float, help="[Hz] AT sender rate (default 30)")
     link.add_argument("--duration", type=float, help="[s] stop after this long")
     mock = link.add_argument_group("mock link (the simulator in this process, no sockets: for integration tests)")
     mock.add_argument("--mock", metavar="SCENE", help="fly an in-process simulated drone in SCENE (e.g. college-room)")
@@ -475,17 +692,18 @@ def build_parser() -> argparse.ArgumentParser:
     insp.set_defaults(func=cmd_link_inspect)
 
     sim = sub.add_parser("sim", help="the simulated AR.Drone 2 (same wire protocol, on a loopback address)")
-    sim.add_argument("--scene", default="college-room", help="built-in scene name or a scene file (.toml)")
-    sim.add_argument("--address", default="127.0.0.1", help="loopback address to serve on (127.0.0.N for drone N)")
-    sim.add_argument("--seed", type=int, default=0, help="seed of every random process")
+    sim.add_argument("--scene", help="built-in scene name or a scene file (.toml; default college-room)")
+    sim.add_argument("--address", help="loopback address to serve on (127.0.0.N for drone N; default 127.0.0.1)")
+    sim.add_argument("--seed", type=int, help="seed of every random process (default 0)")
     sim.add_argument("--wind", type=float, metavar="SPEED", help="[m/s] mean wind speed instead of the scene's")
     sim.add_argument("--scenario", type=Path, metavar="FILE.toml", help="timed pushes, wind changes, camera faults")
     sim.add_argument("--truth-file", type=Path, metavar="FILE.tum", help="ground truth at every physics step (TUM)")
     sim.add_argument("--no-video", action="store_true", help="do not render or serve the front camera")
-    sim.add_argument("--jitter-ms", type=float, default=0.0, help="[ms] extra random network delay, mean (0-500)")
-    sim.add_argument("--navdata-loss", type=float, default=0.0, help="fraction of navdata packets lost (0-1)")
-    sim.add_argument("--at-loss", type=float, default=0.0, help="fraction of AT datagrams lost (0-1)")
+    sim.add_argument("--jitter-ms", type=float, help="[ms] extra random network delay, mean (0-500)")
+    sim.add_argument("--navdata-loss", type=float, help="fraction of navdata packets lost (0-1)")
+    sim.add_argument("--at-loss", type=float, help="fraction of AT datagrams lost (0-1)")
     sim.add_argument("--battery", type=float, metavar="PCT", help="[%%] battery charge at boot (default full)")
+    sim.add_argument("--fault-log", type=Path, metavar="FILE.jsonl", help="faults and every PCMD received (JSON lines)")
     sim.add_argument(
         "--oracle-vision",
         action="store_true",
@@ -496,12 +714,12 @@ def build_parser() -> argparse.ArgumentParser:
     sim.set_defaults(func=cmd_sim)
 
     control = sub.add_parser("control", help="the control service: hold, goto, map-initialisation manoeuvre (PID)")
-    control.add_argument("--rate-hz", type=float, default=50.0, help="[Hz] control rate, 5-100 (default 50)")
+    control.add_argument("--rate-hz", type=float, help="[Hz] control rate, 5-100 (default 50)")
     control.add_argument(
         "--no-require-map", action="store_true", help="allow hold/goto on navdata alone (before ops/init)"
     )
-    control.add_argument("--geofence-radius", type=float, default=3.0, help="[m] from the world origin (default 3)")
-    control.add_argument("--geofence-altitude", type=float, default=2.5, help="[m] above the floor (default 2.5)")
+    control.add_argument("--geofence-radius", type=float, help="[m] from the world origin (default 3)")
+    control.add_argument("--geofence-altitude", type=float, help="[m] above the floor (default 2.5)")
     control.add_argument("--duration", type=float, help="[s] stop after this long")
     _add_bus_args(control)
     control.set_defaults(func=cmd_control)
@@ -559,9 +777,10 @@ def build_parser() -> argparse.ArgumentParser:
     ctl_p.add_argument(
         "verb",
         choices=("takeoff", "land", "emergency", "trim", "calibrate_magneto", "init", "keyframe", "hold", "goto",
-                 "push", "camera", "status"),
+                 "push", "camera", "fault", "status"),
     )  # fmt: skip
-    ctl_p.add_argument("values", nargs="*", help="goto X Y Z YAW_DEG | push DX DY | camera normal|covered|frozen")
+    ctl_p.add_argument("values", nargs="*", help="goto X Y Z YAW_DEG | push DX DY | camera normal|covered|frozen | "
+                                                 "fault NAME DURATION_S [VALUE] | fault battery PCT")  # fmt: skip
     ctl_p.add_argument("--timeout", type=float, default=10.0, help="[s] how long the service may take (default 10)")
     _add_bus_args(ctl_p)
     ctl_p.set_defaults(func=cmd_ctl)
@@ -579,6 +798,8 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--listen", action="append", metavar="ENDPOINT", help="router endpoint (tcp/127.0.0.1:7447)")
     up.add_argument("--connect", action="append", metavar="ENDPOINT", help="endpoint the services connect to")
     up.add_argument("--run-dir", type=Path, help="where run.log goes (default out/runs/<time>)")
+    up.add_argument("--secure", type=Path, metavar="DIR", help="secure bus: TLS + mTLS + access control, each "
+                    "service with its role's certificate from `dronestab certs DIR`")  # fmt: skip
     up.add_argument("--seed", type=int, default=0, help="simulator seed (with --sim)")
     up.add_argument(
         "--oracle-vision",
@@ -588,7 +809,23 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--mission", choices=MISSIONS, help="fly a scripted mission; the run ends when it does")
     up.add_argument("--push", type=float, default=0.2, help="[m] the mission's sideways push (simulator)")
     up.add_argument("--hold", type=float, help="[s] how long the mission holds (default 20)")
+    up.add_argument("--config", type=Path, metavar="FILE.toml", help="deployment file, passed to every service")
     up.set_defaults(func=cmd_up)
+
+    cfg_p = sub.add_parser("config", help="the deployment file: show the effective tunables, check a file, write one")
+    cfg_sub = cfg_p.add_subparsers(dest="config_command", metavar="SUBCOMMAND", required=True)
+    show = cfg_sub.add_parser("show", help="every tunable: effective value, unit, range, source (default/file/--set)")
+    show.add_argument("--file", type=Path, metavar="FILE.toml", help="deployment file (default: none, the defaults)")
+    show.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override one value (repeatable)")
+    show.add_argument("--json", action="store_true", help="JSON instead of text")
+    show.set_defaults(func=cmd_config)
+    chk = cfg_sub.add_parser("check", help="validate a deployment file: 'ok' (exit 0) or every problem (exit 1)")
+    chk.add_argument("file", type=Path, metavar="FILE.toml")
+    chk.set_defaults(func=cmd_config)
+    ini = cfg_sub.add_parser("init", help="write a deployment file with every default, units and ranges as comments")
+    ini.add_argument("file", type=Path, metavar="FILE.toml")
+    ini.add_argument("--force", action="store_true", help="overwrite an existing file")
+    ini.set_defaults(func=cmd_config)
 
     mis = sub.add_parser("mission", help="fly a scripted mission over the bus (take off, hold, push, land)")
     mis.add_argument("name", choices=MISSIONS)
@@ -617,18 +854,37 @@ def build_parser() -> argparse.ArgumentParser:
     hold_p.add_argument("--plot", type=Path, help="PNG of the tracks and errors")
     hold_p.add_argument("--work", type=Path, default=Path("out/eval/logs"), help="per-run service logs")
     hold_p.set_defaults(func=cmd_eval)
+    faults_p = ev_sub.add_parser("faults", help="scripted fault experiments during a hold: one row per fault")
+    faults_p.add_argument("--fault", action="append", metavar="NAME", help="repeatable; default: every fault")
+    faults_p.add_argument("--mode", choices=("oracle", "vision"), default="oracle",
+                          help="the simulator's stand-in pose (default, less CPU) or the real vision")  # fmt: skip
+    faults_p.add_argument("--seed", type=int, default=0, help="simulator and fault seed")
+    faults_p.add_argument("--scene", default="college-room")
+    faults_p.add_argument("--json", type=Path, default=Path("out/eval/faults.json"))
+    faults_p.add_argument("--work", type=Path, default=Path("out/eval/faults"), help="per-fault logs")
+    faults_p.set_defaults(func=cmd_eval_faults)
 
     router = sub.add_parser("router", help="a Zenoh router (hub of the bus; every service connects to it)")
     router.add_argument(
         "--listen", action="append", metavar="ENDPOINT", help="endpoint(s) to listen on (default tcp/127.0.0.1:7447)"
     )
+    router.add_argument("--secure", type=Path, metavar="DIR", help="TLS, mTLS, access control (`dronestab certs`)")
     router.set_defaults(func=cmd_router)
+
+    certs = sub.add_parser("certs", help="make the CA and one key + certificate per identity for `--secure DIR`")
+    certs.add_argument("dir", type=Path, metavar="DIR")
+    certs.add_argument("--services", nargs="+", metavar="ROLE", help="service identities (default: every role)")
+    certs.add_argument("--operators", type=int, default=1, help="operator identities: operator, operator-2, ...")
+    certs.add_argument("--days", type=int, default=365, help="[days] validity of the certificates")
+    certs.add_argument("--force", action="store_true", help="overwrite the certificates in a non-empty DIR")
+    certs.set_defaults(func=cmd_certs)
 
     sch = sub.add_parser("schemas", help="message schemas")
     sch_sub = sch.add_subparsers(dest="schemas_command", metavar="SUBCOMMAND", required=True)
     exp = sch_sub.add_parser("export", help="write one JSON Schema per message type into DIR")
     exp.add_argument("dir", type=Path)
     exp.set_defaults(func=cmd_schemas_export)
+    _add_bus_introspection(sub)
 
     bench = sub.add_parser("bench", help="benchmarks (print a table, write JSON)")
     bench.add_argument("what", choices=("link", "sim", "fusion", "vision"))
@@ -648,11 +904,17 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--push", type=float, default=0.0, metavar="DY", help="[m] push sideways during the hover")
     demo.set_defaults(func=cmd_demo)
 
+    docs = sub.add_parser("docs", help="regenerate docs/architecture.svg and the tables of docs/services/*.md")
+    docs.add_argument("--check", action="store_true", help="only check they are current (exit 1 if not)")
+    docs.set_defaults(func=cmd_docs)
+
     view = sub.add_parser("view", help="the rerun viewer bridge: log the bus (video, map, poses, series) to rerun")
     view.add_argument("--save", type=Path, metavar="FILE.rrd", help="write the recording to this file")
     view.add_argument("--serve", action="store_true", help="serve gRPC on 127.0.0.1 for `rerun --connect`")
     view.add_argument("--serve-port", type=int, default=9876, help="port for --serve (default 9876)")
     view.add_argument("--spawn", action="store_true", help="start a rerun viewer window (needs a display)")
+    view.add_argument("--web", action="store_true", help="serve the rerun web viewer on 127.0.0.1 for a browser")
+    view.add_argument("--web-port", type=int, default=9090, help="HTTP port for --web (default 9090)")
     view.add_argument(
         "--video",
         choices=("stream", "jpeg", "grey", "off"),

@@ -23,6 +23,7 @@ OpsVerb = Literal[
     "push",
     "camera",
     "status",
+    "fault",
 ]
 
 
@@ -39,6 +40,13 @@ class OpsRequest(Message, frozen=True, kw_only=True):
     camera: Annotated[
         Literal["normal", "covered", "frozen"] | None, doc("camera fault to simulate (simulator only)")
     ] = None
+    fault: Annotated[str | None, doc("fault to inject (simulator only): navdata-loss, wifi-cut, ...")] = None
+    duration_s: Annotated[float | None, doc("[s] how long the injected fault lasts (simulator)")] = None
+    probability: Annotated[float | None, doc("[0, 1] per packet or record, for the faults that draw (simulator)")] = (
+        None
+    )
+    rate_hz: Annotated[float | None, doc("[1/s] garbage datagrams or chunks per second (simulator)")] = None
+    battery_pct: Annotated[float | None, doc("[%] battery charge to set (simulator fault 'battery')")] = None
     timeout_s: Annotated[float, doc("[s] how long the service may take before replying with an error")] = 10.0
     requester: Annotated[str, doc("who asks (cli, teleop, supervisor)")] = ""
 

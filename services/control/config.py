@@ -21,6 +21,9 @@ controller, the safety rules, the service and `dronestab tune`. Sources, as in s
 Units of the gains: a command fraction "u" in [-1, 1] is a fraction of the configured maximum (tilt
 `euler_angle_max`, vertical speed `control_vz_max`, yaw rate `control_yaw`), so x/y gains are in u per m, u per m/s,
 u per m·s; z gains in u (of control_vz_max) per m, per m/s, per m·s; yaw in u (of control_yaw) per rad.
+
+Each numeric field is declared with `tunable(default, unit, low, high)` (dronestab/tunables.py), checked by
+`check_tunables` first in `__post_init__`; the cross-field rules follow it.
 """
 
 from __future__ import annotations
@@ -29,6 +32,8 @@ import math
 from dataclasses import dataclass, field, fields
 from typing import Final
 
+from dronestab.tunables import check_tunables, tunable
+
 DEG: Final = math.pi / 180.0
 
 
@@ -36,47 +41,27 @@ class ControlConfigError(ValueError):
     """A control tunable is out of its documented range."""
 
 
-def _check(owner: str, name: str, value: float, low: float, high: float) -> None:
-    if not (math.isfinite(value) and low <= value <= high):
-        raise ControlConfigError(f"{owner}.{name} = {value!r} outside [{low}, {high}]")
-
-
-def _check_fields(obj: object, ranges: dict[str, tuple[float, float]]) -> None:
-    for name, (low, high) in ranges.items():
-        _check(type(obj).__name__, name, float(getattr(obj, name)), low, high)
-
-
 @dataclass(frozen=True, slots=True)
 class PidGains:
     """Gains and limits of one PID axis (units per axis: see the module docstring)."""
 
-    kp: float
+    kp: float = tunable(unit="u per unit of error", low=0.0, high=20.0)
     """[u per unit of error] 0–20. Proportional gain."""
-    kd: float = 0.0
+    kd: float = tunable(0.0, "u per unit/s", 0.0, 20.0)
     """[u per unit/s] 0–20. Derivative gain, applied to (reference rate − **estimated** rate), never to a
     differenced error."""
-    ki: float = 0.0
+    ki: float = tunable(0.0, "u per unit·s", 0.0, 10.0)
     """[u per unit·s] 0–10. Integral gain; 0 disables the integrator (the paper's choice)."""
-    i_limit: float = 0.2
+    i_limit: float = tunable(0.2, "u", 0.0, 1.0)
     """[u] 0–1. Anti-windup: the integral term |ki·∫e| never exceeds this; it also stops integrating while the
     output is saturated in the error's direction (conditional integration)."""
-    out_min: float = -1.0
+    out_min: float = tunable(-1.0, "u", -1.0, 0.0)
     """[u] -1–0. Lower output clamp."""
-    out_max: float = 1.0
+    out_max: float = tunable(1.0, "u", 0.0, 1.0)
     """[u] 0–1. Upper output clamp."""
 
     def __post_init__(self) -> None:
-        _check_fields(
-            self,
-            {
-                "kp": (0.0, 20.0),
-                "kd": (0.0, 20.0),
-                "ki": (0.0, 10.0),
-                "i_limit": (0.0, 1.0),
-                "out_min": (-1.0, 0.0),
-                "out_max": (0.0, 1.0),
-            },
-        )
+        check_tunables(self, ControlConfigError)
         if self.out_max - self.out_min <= 0.0:
             raise ControlConfigError(f"PidGains output range [{self.out_min}, {self.out_max}] is empty")
 
@@ -86,100 +71,73 @@ class ModelConfig:
     """The identified closed-loop model of the AR.Drone 2 (per horizontal axis) and the loop's delays: used by
     `dronestab tune` and by the goto feed-forward. Must match what the link configures on the drone."""
 
-    euler_angle_max_rad: float = 12.0 * DEG
+    euler_angle_max_rad: float = tunable(12.0 * DEG, "rad", 0.05, 0.52)
     """[rad] 0.05–0.52. Tilt of a ±1 roll/pitch fraction. [proto] the link's control:euler_angle_max (12°)."""
-    control_vz_max_m_s: float = 0.7
+    control_vz_max_m_s: float = tunable(0.7, "m/s", 0.2, 2.0)
     """[m/s] 0.2–2. Vertical speed of a ±1 vz fraction. [proto] control_vz_max 700 mm/s."""
-    control_yaw_rad_s: float = 100.0 * DEG
+    control_yaw_rad_s: float = tunable(100.0 * DEG, "rad/s", 0.7, 6.11)
     """[rad/s] 0.7–6.11. Yaw rate of a ±1 yaw fraction. [proto] control_yaw 100°/s."""
-    tilt_time_constant_s: float = 1.0 / 7.0
+    tilt_time_constant_s: float = tunable(1.0 / 7.0, "s", 0.02, 1.0)
     """[s] 0.02–1. Roll/pitch follow their reference with this first-order lag. [tum] 1/c3 = 0.143 s."""
-    speed_drag_1_s: float = 0.58
+    speed_drag_1_s: float = tunable(0.58, "1/s", 0.0, 5.0)
     """[1/s] 0–5. Horizontal speed decays at this rate (v̇ = g·tilt − drag·v). [tum] c1 = 0.58 (τ 1.72 s)."""
-    vz_time_constant_s: float = 1.25
+    vz_time_constant_s: float = tunable(1.25, "s", 0.05, 5.0)
     """[s] 0.05–5. Vertical speed follows its reference with this lag. [tum] 1/c7 = 1.25 s."""
-    yaw_rate_time_constant_s: float = 0.04
+    yaw_rate_time_constant_s: float = tunable(0.04, "s", 0.005, 1.0)
     """[s] 0.005–1. Yaw rate follows its reference with this lag. [tum] 1/c5 = 0.04 s."""
-    loop_delay_s: float = 0.2
+    loop_delay_s: float = tunable(0.2, "s", 0.0, 1.0)
     """[s] 0–1. Measurement → actuation delay without prediction: video ~0.135 s + commands ~0.06 s. [anchor]
     [paper]."""
-    command_delay_s: float = 0.07
+    command_delay_s: float = tunable(0.07, "s", 0.0, 1.0)
     """[s] 0–1. What fusion's prediction must still cover: fusion compensates the measurement delays itself (each
     sample is fused at its sample time, the state propagated to now through the commands in force), so a command
     computed now acts after its own way to the motors: 60 ms [anchor] (the simulator's command latency) + state →
     command → PCMD datagram ~5 ms (`dronestab eval hold` measures 2–3 ms) + the physics' 5 ms sampling. [tuned]"""
-    prediction_horizon_s: float = 0.08
+    prediction_horizon_s: float = tunable(0.08, "s", 0.0, 1.0)
     """[s] 0–1. How far ahead fusion predicts (FusionState.predicted; must match FusionConfig.prediction_horizon_s).
     [tuned] the command delay plus ~10 ms: the paper's 0.2 s covered the measurement delay too, which fusion already
     compensates, and predicting 0.13 s past the command's action only added the prediction's error (the velocity,
     ~20 mm/s, enters through Kd): in the simulator 0.08 s held 8 % closer than 0.2 s (same seeds, same gains)."""
 
     def __post_init__(self) -> None:
-        _check_fields(
-            self,
-            {
-                "euler_angle_max_rad": (0.05, 0.52),
-                "control_vz_max_m_s": (0.2, 2.0),
-                "control_yaw_rad_s": (0.7, 6.11),
-                "tilt_time_constant_s": (0.02, 1.0),
-                "speed_drag_1_s": (0.0, 5.0),
-                "vz_time_constant_s": (0.05, 5.0),
-                "yaw_rate_time_constant_s": (0.005, 1.0),
-                "loop_delay_s": (0.0, 1.0),
-                "command_delay_s": (0.0, 1.0),
-                "prediction_horizon_s": (0.0, 1.0),
-            },
-        )
+        check_tunables(self, ControlConfigError)
 
 
 @dataclass(frozen=True, slots=True)
 class SafetyConfig:
     """When the controller gives the drone back to its firmware hover, or lands it (safety.py)."""
 
-    max_state_age_s: float = 0.3
+    max_state_age_s: float = tunable(0.3, "s", 0.05, 2.0)
     """[s] 0.05–2. A fusion state whose sample is older than this → hover. [design] 0.3 s."""
-    max_navdata_age_s: float = 0.5
+    max_navdata_age_s: float = tunable(0.5, "s", 0.05, 5.0)
     """[s] 0.05–5. Navdata older than this (battery, emergency and flying state unknown) → hover. [estimate] the
     link publishes navdata at 15–200 Hz; 0.5 s is many lost packets."""
-    max_position_cov_trace_m2: float = 0.25
+    max_position_cov_trace_m2: float = tunable(0.25, "m²", 0.001, 100.0)
     """[m²] 0.001–100. Trace of the position covariance (x, y, z) above this → hover (σ ≈ 0.29 m per axis).
     [estimate] tum fuses vision with 0.2² m² per axis; a trace beyond 6× that means the estimate is lost."""
-    max_vision_lost_s: float = 1.5
+    max_vision_lost_s: float = tunable(1.5, "s", 0.0, 60.0)
     """[s] 0–60. Vision lost (fusion on navdata alone) longer than this while a vision-based mode flies → hover.
     [estimate] navdata dead reckoning drifts ~1 cm/s (ANCHORS.md): 1.5 s is ~2 cm."""
     require_map: bool = True
     """Hold and goto need the visual map (FusionState.vision_used); they are refused before it exists and the
     vision-lost rule applies to them. False: they may fly on navdata alone (drifts ~20 cm in 20 s)."""
-    land_battery_pct: float = 15.0
+    land_battery_pct: float = tunable(15.0, "%", 0.0, 100.0)
     """[%] 0–100. Battery below this → land. [estimate] the firmware's own VBAT_LOW comes at 20 %."""
     land_on_low_battery_flag: bool = True
     """The firmware's VBAT_LOW state bit also lands the drone."""
-    geofence_radius_m: float = 3.0
+    geofence_radius_m: float = tunable(3.0, "m", 0.2, 1000.0)
     """[m] 0.2–1000. Horizontal distance from the world origin (the first keyframe) beyond which → hover, then
     land. [estimate] a room."""
-    geofence_altitude_m: float = 2.5
+    geofence_altitude_m: float = tunable(2.5, "m", 0.3, 100.0)
     """[m] 0.3–100. Height above the floor (navdata ultrasound altitude) beyond which → hover, then land.
     [estimate] below a 3 m ceiling, inside the firmware's altitude_max 3 m."""
-    geofence_min_altitude_m: float = 0.3
+    geofence_min_altitude_m: float = tunable(0.3, "m", 0.0, 5.0)
     """[m] 0–5. Goto targets lower than this above the floor are refused. [estimate] the firmware hovers ≥ 0.3 m."""
-    geofence_hover_s: float = 1.0
+    geofence_hover_s: float = tunable(1.0, "s", 0.0, 30.0)
     """[s] 0–30. After a geofence breach, firmware hover this long before landing. [estimate]"""
 
     def __post_init__(self) -> None:
-        _check_fields(
-            self,
-            {
-                "max_state_age_s": (0.05, 2.0),
-                "max_navdata_age_s": (0.05, 5.0),
-                "max_position_cov_trace_m2": (0.001, 100.0),
-                "max_vision_lost_s": (0.0, 60.0),
-                "land_battery_pct": (0.0, 100.0),
-                "geofence_radius_m": (0.2, 1000.0),
-                "geofence_altitude_m": (0.3, 100.0),
-                "geofence_min_altitude_m": (0.0, 5.0),
-                "geofence_hover_s": (0.0, 30.0),
-            },
-        )
+        check_tunables(self, ControlConfigError)
         if self.geofence_min_altitude_m >= self.geofence_altitude_m:
             raise ControlConfigError("SafetyConfig.geofence_min_altitude_m must be below geofence_altitude_m")
 
@@ -188,73 +146,51 @@ class SafetyConfig:
 class GotoConfig:
     """The goto mode: a straight-line reference with a trapezoidal speed profile, then arrival (behaviours.py)."""
 
-    speed_m_s: float = 0.5
+    speed_m_s: float = tunable(0.5, "m/s", 0.02, 3.0)
     """[m/s] 0.02–3. Cruise speed of the reference. [estimate] slow enough for PTAM to keep tracking indoors."""
-    accel_m_s2: float = 0.5
+    accel_m_s2: float = tunable(0.5, "m/s²", 0.05, 5.0)
     """[m/s²] 0.05–5. Acceleration of the reference (≈ 2.9° of tilt). [estimate]"""
-    yaw_rate_rad_s: float = 30.0 * DEG
+    yaw_rate_rad_s: float = tunable(30.0 * DEG, "rad/s", 0.05, 3.0)
     """[rad/s] 0.05–3. Turn rate of the yaw reference. [tum] fast yaw makes PTAM lose tracking: 30°/s."""
-    arrive_position_m: float = 0.08
+    arrive_position_m: float = tunable(0.08, "m", 0.01, 2.0)
     """[m] 0.01–2. Arrived when within this distance (3-D) of the goal ... [estimate]"""
-    arrive_speed_m_s: float = 0.1
+    arrive_speed_m_s: float = tunable(0.1, "m/s", 0.01, 2.0)
     """[m/s] 0.01–2. ... moving slower than this ... [estimate]"""
-    arrive_yaw_rad: float = 5.0 * DEG
+    arrive_yaw_rad: float = tunable(5.0 * DEG, "rad", 0.005, 1.0)
     """[rad] 0.005–1. ... within this yaw ... [estimate]"""
-    arrive_dwell_s: float = 0.3
+    arrive_dwell_s: float = tunable(0.3, "s", 0.0, 10.0)
     """[s] 0–10. ... for this long. [estimate]"""
 
     def __post_init__(self) -> None:
-        _check_fields(
-            self,
-            {
-                "speed_m_s": (0.02, 3.0),
-                "accel_m_s2": (0.05, 5.0),
-                "yaw_rate_rad_s": (0.05, 3.0),
-                "arrive_position_m": (0.01, 2.0),
-                "arrive_speed_m_s": (0.01, 2.0),
-                "arrive_yaw_rad": (0.005, 1.0),
-                "arrive_dwell_s": (0.0, 10.0),
-            },
-        )
+        check_tunables(self, ControlConfigError)
 
 
 @dataclass(frozen=True, slots=True)
 class InitConfig:
     """The automatic map-initialisation manoeuvre (behaviours.py): hold, keyframe, baseline move, hold, keyframe."""
 
-    settle_min_s: float = 1.0
+    settle_min_s: float = tunable(1.0, "s", 0.0, 30.0)
     """[s] 0–30. Hold at least this long before each keyframe ... [tum] autoInit hovers 0.8 s before keyframe 2."""
-    settle_max_s: float = 5.0
+    settle_max_s: float = tunable(5.0, "s", 0.1, 60.0)
     """[s] 0.1–60. ... and at most this long (then the keyframe is taken anyway). [estimate]"""
-    settle_speed_m_s: float = 0.05
+    settle_speed_m_s: float = tunable(0.05, "m/s", 0.005, 1.0)
     """[m/s] 0.005–1. ... until slower than this. [estimate]"""
-    baseline_right_m: float = 0.10
+    baseline_right_m: float = tunable(0.10, "m", -2.0, 2.0)
     """[m] -2–2. The known baseline: move this far to the right (body −y) between the keyframes; negative = left.
     [paper] "move the drone 10 cm to the right"."""
-    baseline_up_m: float = 0.15
+    baseline_up_m: float = tunable(0.15, "m", -0.5, 0.5)
     """[m] -0.5–0.5. ... and this far up at the same time. The vision service fixes the map's scale from the
     altitude change (the ultrasound altimeter is precise; the navdata velocities that give the sideways part drift,
     measured: a 25 cm true move read as 17 cm), as tum_ardrone's autoInit climbs for the same reason. [tum]"""
-    baseline_speed_m_s: float = 0.1
+    baseline_speed_m_s: float = tunable(0.1, "m/s", 0.02, 1.0)
     """[m/s] 0.02–1. Speed of the baseline move. [estimate] slow: navdata-only dead reckoning is good over ~1 s."""
-    keyframe_timeout_s: float = 15.0
+    keyframe_timeout_s: float = tunable(15.0, "s", 0.2, 30.0)
     """[s] 0.2–30. An ops/keyframe without a reply after this fails the manoeuvre; the second one's reply waits for
     the mapper's initialisation (LK, E and H, bundle adjustment): measured 1–4 s with the whole stack on 2 cores, so
     3 s failed `make run` now and then. [measured]"""
 
     def __post_init__(self) -> None:
-        _check_fields(
-            self,
-            {
-                "settle_min_s": (0.0, 30.0),
-                "settle_max_s": (0.1, 60.0),
-                "settle_speed_m_s": (0.005, 1.0),
-                "baseline_right_m": (-2.0, 2.0),
-                "baseline_speed_m_s": (0.02, 1.0),
-                "baseline_up_m": (-0.5, 0.5),
-                "keyframe_timeout_s": (0.2, 30.0),
-            },
-        )
+        check_tunables(self, ControlConfigError)
         if self.settle_min_s > self.settle_max_s:
             raise ControlConfigError("InitConfig.settle_min_s must not exceed settle_max_s")
         if math.hypot(self.baseline_right_m, self.baseline_up_m) < 0.02:
@@ -265,16 +201,16 @@ class InitConfig:
 class LandConfig:
     """The land mode: ask the link (ops/land) and hover until it confirms."""
 
-    timeout_s: float = 10.0
+    timeout_s: float = tunable(10.0, "s", 1.0, 60.0)
     """[s] 1–60. How long one ops/land request may take (the link replies once LANDED). [estimate] ~3 s from 1 m."""
-    retry_s: float = 1.0
+    retry_s: float = tunable(1.0, "s", 0.1, 30.0)
     """[s] 0.1–30. Wait before asking again after a failed ops/land. [estimate]"""
-    attempts: int = 5
+    attempts: int = tunable(5, "-", 1, 100)
     """[-] 1–100. Failed ops/land requests before the land mode gives up (the firmware's own watchdog and
     low-battery landing remain). [estimate]"""
 
     def __post_init__(self) -> None:
-        _check_fields(self, {"timeout_s": (1.0, 60.0), "retry_s": (0.1, 30.0), "attempts": (1, 100)})
+        check_tunables(self, ControlConfigError)
 
 
 def _xy_gains() -> PidGains:
@@ -317,15 +253,15 @@ def _yaw_gains() -> PidGains:
 class ControlConfig:
     """Everything the control service needs. Frozen and validated on construction."""
 
-    rate_hz: float = 50.0
+    rate_hz: float = tunable(50.0, "Hz", 5.0, 100.0)
     """[Hz] 5–100. Control rate: a command on every new fusion state, at most this often, and at least at
     rate/1.5 without one (stale checks, status). [tuned] fusion publishes at 50 Hz (FusionConfig.publish_rate_hz):
     at 30 Hz (tum's, the paper's video rate) a state arriving 20 ms after the last tick waited 13 ms for the rate cap
     (the state → command latency was ~11 ms median); at 50 Hz every state is answered at once."""
-    command_ttl_ms: int = 150
+    command_ttl_ms: int = tunable(150, "ms", 20, 1000)
     """[ms] 20–1000. Validity of each command after its computation (the link hovers when it runs out; it also
     applies its own 150 ms timeout). [tum] commands re-sent at least every 110 ms; 4.5 control periods."""
-    min_prediction_lead_s: float = 0.05
+    min_prediction_lead_s: float = tunable(0.05, "s", 0, 1)
     """[s] 0–1. FusionState.predicted must lie at least this far past now to count as a prediction; otherwise
     the slower `xy_unpredicted` gains fly (the loop then carries the whole measurement delay). [tuned]"""
     xy: PidGains = field(default_factory=_xy_gains)
@@ -345,13 +281,13 @@ class ControlConfig:
     before they are rotated into the body by yaw. It removes the PD's steady offset (0.195 m per m/s² of constant
     push) and answers a disturbance before it has moved the drone (the anchor's "only if the predictor also carries
     a disturbance estimate"). Off while the estimate is too uncertain (`disturbance_ff_max_sigma_m_s2`)."""
-    disturbance_ff_gain: float = 1.0
+    disturbance_ff_gain: float = tunable(1.0, "-", 0.0, 1.5)
     """[-] 0–1.5. Fraction of the estimated disturbance cancelled. [physics] 1: the Kalman mean is the best guess;
     less only if the estimate were noisier than the disturbance."""
-    disturbance_ff_max_u: float = 0.25
+    disturbance_ff_max_u: float = tunable(0.25, "u", 0.0, 1.0)
     """[u] 0–1. The feed-forward's length (the x/y pair as a vector) never exceeds this (3° of tilt at 12° per u,
     0.51 m/s²: ten times the indoor turbulence, a push by hand is not a disturbance to lean into). [estimate]"""
-    disturbance_ff_max_sigma_m_s2: float = 0.038
+    disturbance_ff_max_sigma_m_s2: float = tunable(0.038, "m/s²", 0.001, 5.0)
     """[m/s²] 0.001–5. Feed-forward only while both disturbance standard deviations (FusionState.disturbance_var_x/y)
     are below this: the estimate must have learnt something. [tuned] fusion's prior is 0.04 m/s²
     (FusionConfig.disturbance_sigma_m_s2), which the variance relaxes back to without measurements; holding on
@@ -363,17 +299,7 @@ class ControlConfig:
     land: LandConfig = field(default_factory=LandConfig)
 
     def __post_init__(self) -> None:
-        _check_fields(
-            self,
-            {
-                "rate_hz": (5.0, 100.0),
-                "command_ttl_ms": (20, 1000),
-                "min_prediction_lead_s": (0, 1),
-                "disturbance_ff_gain": (0.0, 1.5),
-                "disturbance_ff_max_u": (0.0, 1.0),
-                "disturbance_ff_max_sigma_m_s2": (0.001, 5.0),
-            },
-        )
+        check_tunables(self, ControlConfigError)
         if self.command_ttl_ms < 1000.0 / self.rate_hz:
             raise ControlConfigError(
                 f"ControlConfig.command_ttl_ms {self.command_ttl_ms} is shorter than one control period "

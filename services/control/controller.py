@@ -382,6 +382,10 @@ class Controller:
 
     def request(self, req: OpsRequest, now_ns: int) -> Ticket:
         """Accept or refuse an operator request (hold, goto, init), with the inputs of the last tick."""
+        for name in ("x", "y", "z", "yaw"):  # NaN passes every range comparison: refuse it before the fence
+            v = getattr(req, name)
+            if v is not None and not math.isfinite(v):
+                return Ticket(False, f"{req.verb}: {name} = {v} is not a finite number")
         if req.verb == "hold":
             return self._request_hold(req, now_ns)
         if req.verb == "goto":

@@ -33,13 +33,13 @@ deviation reached after one second of a random walk ("per √s"), i.e. the squar
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
+from dronestab.tables import apply_table
 from dronestab.tunables import check_tunables, choice, tunable
 
 DEG = math.pi / 180.0  # [rad per degree]
@@ -277,6 +277,12 @@ class FusionConfig:
         "[estimate] two 1 % outliers in a row: 1e-4",
         "while tracking, this many consecutive out-of-gate poses that agree inflate the covariance and are fused",
     )
+    reacquire_inflated: bool = _flag(
+        True,
+        (True, False),
+        "[tuned] in-process hold, see services/eval/hold_inprocess.py",
+        "while lost, reacquire_frames consecutive out-of-gate poses that agree are fused inflated (not re-based later)",
+    )
     vision_reset_frames: int = _p(
         15,
         "frames",
@@ -382,20 +388,14 @@ class FusionConfig:
 
     # --- files ------------------------------------------------------------------------------------------------
     @classmethod
-    def from_mapping(cls, values: dict[str, Any], base: FusionConfig | None = None) -> FusionConfig:
-        """A config with `values` (field name → value) over `base` (default: the defaults). Unknown keys fail."""
-        known = {f.name: f for f in fields(cls)}
-        unknown = sorted(set(values) - set(known))
-        if unknown:
-            raise FusionConfigError(f"unknown fusion tunables: {', '.join(unknown)}")
-        coerced: dict[str, Any] = {}
-        for name, value in values.items():
-            default = known[name].default
-            # TOML writes 3 for an integer and 3.0 for a float; accept an integer where a float is expected.
-            if isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
-                value = float(value)
-            coerced[name] = value
-        return dataclasses.replace(base or cls(), **coerced)
+    def from_mapping(cls, values: dict[str, Any], base: FusionConfig | None = None, where: str = "") -> FusionConfig:
+        """A config with `values` (field name → value) over `base` (default: the defaults). Every unknown key,
+        wrong type and out-of-range value is reported in one FusionConfigError (dronestab/tables.py)."""
+        problems: list[str] = []
+        cfg = apply_table(base or cls(), values, "fusion", where=where, problems=problems)
+        if problems:
+            raise FusionConfigError("\n".join(problems))
+        return cfg
 
     @classmethod
     def from_toml(cls, path: Path | str, base: FusionConfig | None = None) -> FusionConfig:
@@ -407,7 +407,7 @@ class FusionConfig:
         table = data.get("fusion", data)
         if not isinstance(table, dict):
             raise FusionConfigError(f"{path}: [fusion] must be a table")
-        return cls.from_mapping(table, base)
+        return cls.from_mapping(table, base, where=str(path))
 
     @staticmethod
     def toml_snippet(values: dict[str, float], comments: dict[str, str] | None = None) -> str:

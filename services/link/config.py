@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import ipaddress
-import math
 from dataclasses import dataclass, field
 from typing import Literal
 
+from dronestab.tunables import check_tunables, tunable
 from services.link.at import AtEncoder
 from services.link.errors import AtEncodeError
 from services.link.navdata import OptionTag
@@ -31,70 +31,50 @@ class LinkConfigError(ValueError):
     """A link tunable is outside its documented range."""
 
 
-def _check(name: str, value: float, low: float, high: float, unit: str, integer: bool = False) -> None:
-    kind = int if integer else int | float
-    if isinstance(value, bool) or not isinstance(value, kind):
-        raise LinkConfigError(f"link.{name} = {value!r} must be {'an integer' if integer else 'a number'} {unit}")
-    if not (math.isfinite(value) and low <= value <= high):
-        raise LinkConfigError(f"link.{name} = {value!r} {unit} is outside [{low}, {high}] {unit}")
-
-
 @dataclass(frozen=True)
 class LinkConfig:
-    """Tunables of `dronestab link`. Units in the names; ranges enforced in __post_init__."""
+    """Tunables of `dronestab link`. Units in the names; `tunable(default, unit, low, high)` ranges checked first in
+    __post_init__ (dronestab/tunables.py), then the rules of the address, modes and drone settings."""
 
     drone_address: str = "192.168.1.1"  # IPv4 of the drone (its own WiFi AP) or of a simulator on 127.0.0.N
-    navdata_port: int = 5554  # UDP, drone -> client
-    at_port: int = 5556  # UDP, client -> drone
-    video_port: int = 5555  # TCP, PaVE/H.264
+    navdata_port: int = tunable(5554, "-", 1, 65535)  # UDP, drone -> client
+    at_port: int = tunable(5556, "-", 1, 65535)  # UDP, client -> drone
+    video_port: int = tunable(5555, "-", 1, 65535)  # TCP, PaVE/H.264
     video_enabled: bool = True
     navdata_mode: Literal["demo", "full"] = "demo"  # demo ~15 Hz, full ~200 Hz with raw sensors
-    navdata_options: int = DEFAULT_DEMO_OPTIONS  # bit mask of option tags requested in demo mode
+    # bit mask of the option tags requested in demo mode
+    navdata_options: int = tunable(DEFAULT_DEMO_OPTIONS, "-", 0, 0xFFFFFFFF)
     drone_config: dict[str, str] = field(default_factory=lambda: dict(DEFAULT_DRONE_CONFIG))
     # Multi-configuration mode (SDK 2): (session, profile, application) ids, 8 hex digits each, sent as
     # AT*CONFIG_IDS before every CONFIG. None: single-configuration mode, as node-ar-drone and pyardrone use.
     config_ids: tuple[str, str, str] | None = None
-    send_rate_hz: float = 30.0  # [Hz] 10-100: AT sender loop (the SDK: 50 Hz, tum_ardrone: >= 9 Hz)
-    command_timeout_ms: float = 150.0  # [ms] 20-1000: an older control/command becomes hover (PCMD flag 0)
-    navdata_retrigger_s: float = 1.0  # [s] 0.1-10: resend the navdata trigger after this much silence
-    config_ack_timeout_s: float = 1.0  # [s] 0.1-10: resend a CONFIG whose ack (state bit 6) did not come
-    video_reconnect_s: float = 0.5  # [s] 0.05-10: wait between video reconnect attempts
-    status_period_s: float = 1.0  # [s] 0.1-10: link/status period
-    # [ms] 0-200: the least drone->host navdata latency of the clock-offset model (the one-way delay cannot be
+    send_rate_hz: float = tunable(30.0, "Hz", 10, 100)  # AT sender loop (the SDK: 50 Hz, tum_ardrone: >= 9 Hz)
+    command_timeout_ms: float = tunable(150.0, "ms", 20, 1000)  # an older control/command becomes hover (PCMD flag 0)
+    navdata_retrigger_s: float = tunable(1.0, "s", 0.1, 10)  # resend the navdata trigger after this much silence
+    config_ack_timeout_s: float = tunable(1.0, "s", 0.1, 10)  # resend a CONFIG whose ack (state bit 6) did not come
+    video_reconnect_s: float = tunable(0.5, "s", 0.05, 10)  # wait between video reconnect attempts
+    status_period_s: float = tunable(1.0, "s", 0.1, 10)  # link/status period
+    # the least drone->host navdata latency of the clock-offset model (the one-way delay cannot be
     # observed, only bounded): the paper's ~60 ms WiFi latency, which the simulator reproduces.
-    navdata_min_latency_ms: float = 60.0
-    video_capture_latency_ms: float = 0.0  # [ms] 0-500: PaVE timestamp to exposure (0: stamp = exposure)
-    clock_window_s: float = 10.0  # [s] 1-600: window of the running min-offset clock estimate
-    takeoff_timeout_s: float = 10.0  # [s] 1-60: ops/takeoff fails if not HOVERING/FLYING by then
-    land_timeout_s: float = 15.0  # [s] 1-60: ops/land fails if not LANDED by then
-    emergency_ticks: int = 5  # sender ticks with the REF emergency bit (the firmware acts on the 0->1 edge)
-    takeoff_min_battery_pct: float = 20.0  # [%] 0-100: ops/takeoff refused below this
-    stale_sequence_window: int = 1000  # packets: a sequence this far below the last one is a drone reset
+    navdata_min_latency_ms: float = tunable(60.0, "ms", 0, 200)
+    video_capture_latency_ms: float = tunable(0.0, "ms", 0, 500)  # PaVE timestamp to exposure (0: stamp = exposure)
+    clock_window_s: float = tunable(10.0, "s", 1, 600)  # window of the running min-offset clock estimate
+    takeoff_timeout_s: float = tunable(10.0, "s", 1, 60)  # ops/takeoff fails if not HOVERING/FLYING by then
+    land_timeout_s: float = tunable(15.0, "s", 1, 60)  # ops/land fails if not LANDED by then
+    # sender ticks with the REF emergency bit (the firmware acts on the 0->1 edge)
+    emergency_ticks: int = tunable(5, "ticks", 1, 100)
+    takeoff_min_battery_pct: float = tunable(20.0, "%", 0, 100)  # ops/takeoff refused below this
+    # a navdata sequence this far below the last one is a drone reset
+    stale_sequence_window: int = tunable(1000, "packets", 1, 1 << 30)
 
     def __post_init__(self) -> None:
+        check_tunables(self, LinkConfigError, "link")
         try:
             ipaddress.IPv4Address(self.drone_address)
         except ValueError as exc:
             raise LinkConfigError(f"link.drone_address {self.drone_address!r} is not an IPv4 address") from exc
-        for name in ("navdata_port", "at_port", "video_port"):
-            _check(name, getattr(self, name), 1, 65535, "", integer=True)
         if self.navdata_mode not in ("demo", "full"):
             raise LinkConfigError(f"link.navdata_mode must be demo or full, got {self.navdata_mode!r}")
-        _check("navdata_options", self.navdata_options, 0, 0xFFFFFFFF, "", integer=True)
-        _check("send_rate_hz", self.send_rate_hz, 10, 100, "Hz")
-        _check("command_timeout_ms", self.command_timeout_ms, 20, 1000, "ms")
-        _check("navdata_retrigger_s", self.navdata_retrigger_s, 0.1, 10, "s")
-        _check("config_ack_timeout_s", self.config_ack_timeout_s, 0.1, 10, "s")
-        _check("video_reconnect_s", self.video_reconnect_s, 0.05, 10, "s")
-        _check("status_period_s", self.status_period_s, 0.1, 10, "s")
-        _check("navdata_min_latency_ms", self.navdata_min_latency_ms, 0, 200, "ms")
-        _check("video_capture_latency_ms", self.video_capture_latency_ms, 0, 500, "ms")
-        _check("clock_window_s", self.clock_window_s, 1, 600, "s")
-        _check("takeoff_timeout_s", self.takeoff_timeout_s, 1, 60, "s")
-        _check("land_timeout_s", self.land_timeout_s, 1, 60, "s")
-        _check("emergency_ticks", self.emergency_ticks, 1, 100, "ticks", integer=True)
-        _check("takeoff_min_battery_pct", self.takeoff_min_battery_pct, 0, 100, "%")
-        _check("stale_sequence_window", self.stale_sequence_window, 1, 1 << 30, "packets", integer=True)
         if self.config_ids is not None and (
             len(self.config_ids) != 3
             or not all(len(i) == 8 and all(c in "0123456789abcdefABCDEF" for c in i) for i in self.config_ids)

@@ -1,7 +1,8 @@
 """`dronestab ctl VERB`: one operator request over the bus, a clear reply, an exit code to match.
 
 Verbs: takeoff, land, emergency, trim, calibrate_magneto (served by the link), init, keyframe (vision), hold,
-goto X Y Z YAW (control), push DX DY (simulator only), status (a one-screen summary read from the bus).
+goto X Y Z YAW (control), push DX DY, camera STATE and fault NAME ... (simulator only), status (a one-screen
+summary read from the bus).
 Exit codes: 0 the request succeeded, 1 it was refused or failed (the reply says why), 2 bad usage.
 """
 
@@ -14,7 +15,7 @@ from typing import TextIO
 from schemas import ControlStatus, FusionState, LinkStatus, Navdata, OpsReply, OpsRequest, VisionPose
 
 REQUEST_VERBS = ("takeoff", "land", "emergency", "trim", "calibrate_magneto", "init", "keyframe", "hold", "goto",
-                 "push", "camera")  # fmt: skip
+                 "push", "camera", "fault")  # fmt: skip
 STATUS_WAIT_S = 1.5  # [s] how long `status` listens for the latest of each topic
 
 
@@ -25,6 +26,8 @@ def build_request(verb: str, words: list[str], timeout_s: float) -> OpsRequest:
         if len(words) != 1 or words[0] not in ("normal", "covered", "frozen"):
             raise ValueError("usage: dronestab ctl camera normal|covered|frozen   (simulator only)")
         return OpsRequest(verb="camera", camera=words[0], timeout_s=timeout_s, requester="cli")  # type: ignore[arg-type]
+    if verb == "fault":
+        return fault_request(words, timeout_s)
     try:
         values = [float(v) for v in words]
     except ValueError:
@@ -42,6 +45,42 @@ def build_request(verb: str, words: list[str], timeout_s: float) -> OpsRequest:
     if values:
         raise ValueError(f"dronestab ctl {verb} takes no arguments")
     return OpsRequest(verb=verb, timeout_s=timeout_s, requester="cli")  # type: ignore[arg-type]
+
+
+FAULT_USAGE = (
+    "usage: dronestab ctl fault NAME DURATION_S [VALUE]   (simulator only; VALUE: the probability of navdata-loss "
+    "and video-corrupt, the rate in Hz of garbage-navdata and garbage-video) | dronestab ctl fault battery PCT"
+)
+
+
+def fault_request(words: list[str], timeout_s: float) -> OpsRequest:
+    """`ctl fault NAME DURATION_S [VALUE]` / `ctl fault battery PCT` as an ops/fault request (ValueError: usage)."""
+    from services.sim.faults import FAULTS, WIRE_FAULTS
+
+    if not words or words[0] not in FAULTS:
+        raise ValueError(f"{FAULT_USAGE}; faults: {', '.join(FAULTS)}")
+    name, rest = words[0], words[1:]
+    try:
+        numbers = [float(v) for v in rest]
+    except ValueError:
+        raise ValueError(f"fault {name}: arguments must be numbers, got {' '.join(rest)}") from None
+    if name == "battery":
+        if len(numbers) != 1:
+            raise ValueError(FAULT_USAGE)
+        return OpsRequest(verb="fault", fault=name, battery_pct=numbers[0], timeout_s=timeout_s, requester="cli")
+    if name in WIRE_FAULTS and not 1 <= len(numbers) <= 2:
+        raise ValueError(FAULT_USAGE)
+    value = numbers[1] if len(numbers) == 2 else None
+    draws = name in ("navdata-loss", "video-corrupt")
+    return OpsRequest(
+        verb="fault",
+        fault=name,
+        duration_s=numbers[0],
+        probability=value if draws else None,
+        rate_hz=value if name.startswith("garbage-") else None,
+        timeout_s=timeout_s,
+        requester="cli",
+    )
 
 
 def send(bus: object, verb: str, values: list[str], timeout_s: float, out: TextIO) -> int:

@@ -2,9 +2,17 @@
 
 Threads: the wire server's own (navdata, AT, video, tcp; see wire.py); one `sim-truth` thread that, every
 `truth_period_s`, advances the model to now (under the server lock), publishes `sim/truth`, publishes the truth
-captured at each camera exposure, and fires due scenario events; Zenoh's threads serve `ops/push`.
+captured at each camera exposure, and fires due scenario events; Zenoh's threads serve `ops/push`,
+`ops/camera` and `ops/fault`.
 Ground truth also goes, at every physics step, to a TUM trajectory file (`timestamp x y z qx qy qz qw`, the
 timestamp in bus-clock seconds). Nothing but evaluation and viewers may read it.
+
+Faults (`services/sim/faults.py`): the scenario's `fault = NAME` events and the sim-only `ops/fault` request put
+wire faults in force (navdata loss/bursts, WiFi cut, corrupted video, garbage datagrams and stream bytes) or set the
+battery charge; while the view is gone (lens covered or frozen, video corrupted, WiFi cut) the oracle pose reports
+`lost`, as a tracker would. `--fault-log FILE` writes JSON lines: every fault's start and end (with the counters of
+what it dropped) and every PCMD that reached the drone with its wall-clock arrival time — what an evaluation needs to
+show that no stale motion command arrived after a cut.
 
 `Simulator(opts, bus, wire=False)` builds the same drone behind a socket-free `DroneEndpoint` instead of the wire
 server, for the mock link (`services/link/mock.py`), which then drives it in process; `truth_tick()` is one pass of
@@ -14,30 +22,33 @@ the truth thread, for a caller that steps time itself (lock-step).
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import threading
 import time
 import tomllib
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
 
 import numpy as np
 import numpy.typing as npt
 
+from dronestab.tunables import check_tunables, tunable
 from schemas.geometry import Pose, Quat, Vec3
 from schemas.ops import OpsReply, OpsRequest
 from schemas.sim_truth import SimTruth
 from schemas.vision_pose import VisionPose
 from services.sim.config import SimConfig, WindConfig
 from services.sim.drone import SimDrone, Truth
+from services.sim.faults import FAULTS, FaultError, FaultSpec
 from services.sim.model import EXPOSURE_S, SimModel
 from services.sim.oracle import OracleVision
 from services.sim.renderer import Renderer
 from services.sim.scene import Scene, floor_functions, load_scene
-from services.sim.wire import DroneEndpoint, DroneWireServer, NetworkConfig
+from services.sim.wire import DroneEndpoint, DroneWireServer, NetworkConfig, Pcmd
 from services.vision.camera import FovCamera
 
 log = logging.getLogger(__name__)
@@ -61,10 +72,12 @@ class ScenarioEvent:
     push_m: tuple[float, float] | None = None  # [m] world-frame push (dx, dy)
     wind_mean_mps: float | None = None  # [m/s] new mean wind speed
     camera: str | None = None  # "normal", "covered" (black frames) or "frozen"
+    fault: FaultSpec | None = None  # a wire fault or the battery charge (services/sim/faults.py)
 
 
 def load_scenario(path: Path) -> list[ScenarioEvent]:
-    """Parse a TOML scenario: `[[events]]` tables with `t` [s] and one of push=[dx,dy], wind_mean_mps, camera."""
+    """Parse a TOML scenario: `[[events]]` tables with `t` [s] and one of push=[dx,dy], wind_mean_mps, camera, or
+    fault=NAME with duration_s [s] and, per fault, probability, rate_hz or battery_pct."""
     try:
         data = tomllib.loads(Path(path).read_text())
     except (OSError, tomllib.TOMLDecodeError) as exc:
@@ -72,9 +85,10 @@ def load_scenario(path: Path) -> list[ScenarioEvent]:
     events = []
     for i, ev in enumerate(data.get("events", [])):
         where = f"scenario {path} events[{i}]"
-        unknown = set(ev) - {"t", "push", "wind_mean_mps", "camera"}
+        known = {"t", "push", "wind_mean_mps", "camera", *FAULT_KEYS}
+        unknown = set(ev) - known
         if unknown:
-            raise ScenarioError(f"{where}: unknown key(s) {sorted(unknown)} (known: t, push, wind_mean_mps, camera)")
+            raise ScenarioError(f"{where}: unknown key(s) {sorted(unknown)} (known: {', '.join(sorted(known))})")
         t = ev.get("t")
         if not isinstance(t, int | float) or t < 0:
             raise ScenarioError(f"{where}: t = {t!r} must be a time >= 0 s")
@@ -90,8 +104,34 @@ def load_scenario(path: Path) -> list[ScenarioEvent]:
         camera = ev.get("camera")
         if camera is not None and camera not in ("normal", "covered", "frozen"):
             raise ScenarioError(f"{where}: camera = {camera!r} must be normal, covered or frozen")
-        events.append(ScenarioEvent(float(t), tuple(push) if push else None, wind, camera))
+        fault = _scenario_fault(ev, where)
+        events.append(ScenarioEvent(float(t), tuple(push) if push else None, wind, camera, fault))
     return sorted(events, key=lambda e: e.t_s)
+
+
+FAULT_KEYS = ("fault", "duration_s", "probability", "rate_hz", "battery_pct")
+
+
+def _scenario_fault(ev: dict[str, object], where: str) -> FaultSpec | None:
+    name = ev.get("fault")
+    if name is None:
+        if extra := [k for k in FAULT_KEYS if k in ev]:
+            raise ScenarioError(f"{where}: {', '.join(extra)} without fault = NAME")
+        return None
+    if not isinstance(name, str) or name not in FAULTS:
+        raise ScenarioError(f"{where}: fault = {name!r} must be one of {', '.join(FAULTS)}")
+    numbers: dict[str, float] = {}
+    for key in FAULT_KEYS[1:]:
+        value = ev.get(key)
+        if value is None:
+            continue
+        if not isinstance(value, int | float) or isinstance(value, bool):
+            raise ScenarioError(f"{where}: {key} = {value!r} must be a number")
+        numbers[key] = float(value)
+    try:
+        return FaultSpec(name, **numbers)
+    except FaultError as exc:
+        raise ScenarioError(f"{where}: {exc}") from exc
 
 
 def wind_config(scene: Scene, mean_override_mps: float | None = None) -> WindConfig:
@@ -145,18 +185,24 @@ class TumWriter:
 class SimOptions:
     scene: str = "college-room"
     address: str = "127.0.0.1"
-    seed: int = 0
-    wind_mean_mps: float | None = None
+    seed: int = tunable(0, "-", 0, 2**63 - 1)
+    wind_mean_mps: float | None = tunable(None, "m/s", 0.0, 15.0)  # None: the scene's wind
     scenario: Path | None = None
     truth_file: Path | None = None
     video: bool = True
     # The 60 ms WiFi latencies live in SimDrone (deterministic, in sim time); on top, the wire server may add
     # random jitter (uniform in [0, 2 x jitter], mean = jitter) and loss for navdata and AT datagrams.
-    network_jitter_s: float = 0.0  # [s] 0-0.5
-    navdata_loss: float = 0.0  # [-] 0-1 fraction of navdata packets lost
-    at_loss: float = 0.0  # [-] 0-1 fraction of AT datagrams lost
-    battery_pct: float | None = None  # [%] 0-100: charge at boot (None: the firmware default, full)
+    network_jitter_s: float = tunable(0.0, "s", 0.0, 0.5)
+    navdata_loss: float = tunable(0.0, "-", 0.0, 1.0)  # fraction of navdata packets lost
+    at_loss: float = tunable(0.0, "-", 0.0, 1.0)  # fraction of AT datagrams lost
+    battery_pct: float | None = tunable(None, "%", 0.0, 100.0)  # charge at boot (None: the firmware default, full)
     oracle_vision: bool = False  # publish a stand-in vision/pose from ground truth (source "oracle")
+    fault_log: Path | None = None  # JSON lines: fault starts/ends and every PCMD received (wall-clock arrival)
+    # the simulated drone's physics, firmware, sensors and latencies (`[sim.physics.*]` of the deployment file)
+    physics: SimConfig = field(default_factory=SimConfig)
+
+    def __post_init__(self) -> None:
+        check_tunables(self, ValueError, "sim")
 
 
 class Simulator:
@@ -177,7 +223,7 @@ class Simulator:
         self.opts = opts
         self.scene = load_scene(opts.scene)
         self.events = deque(load_scenario(opts.scenario) if opts.scenario else [])
-        cfg = SimConfig()
+        cfg = opts.physics
         if opts.battery_pct is not None:
             cfg = dataclasses.replace(
                 cfg, firmware=dataclasses.replace(cfg.firmware, initial_battery_percent=opts.battery_pct)
@@ -228,6 +274,9 @@ class Simulator:
         self._thread: threading.Thread | None = None
         self._tum: TumWriter | None = None
         self.t0_wall_ns = 0
+        self._fault_log: IO[str] | None = None
+        self._log_lines: deque[str] = deque()  # JSON lines waiting for the truth thread to write them
+        self._next_lost_s = 0.0  # [s] sim time of the next "lost" oracle pose while the view is gone
 
     def start(self, truth_thread: bool = True) -> None:
         """Start the drone (the wire server, or the endpoint's clock) and, unless `truth_thread` is False (the
@@ -240,6 +289,10 @@ class Simulator:
         if self.opts.truth_file is not None:
             self._tum = TumWriter(self.opts.truth_file, self.t0_wall_ns)
             self.model.on_step = self._tum
+        if self.opts.fault_log is not None:
+            self.opts.fault_log.parent.mkdir(parents=True, exist_ok=True)
+            self._fault_log = self.opts.fault_log.open("w", buffering=1 << 16)
+            self.endpoint.on_pcmd = self._log_pcmd
         if self.bus is not None:
             from dronestab.bus import Bus
 
@@ -248,6 +301,7 @@ class Simulator:
             self._pose_pub = self.bus.publisher("vision/pose", VisionPose)
             self.bus.serve_ops("push", self._op_push)
             self.bus.serve_ops("camera", self._op_camera)
+            self.bus.serve_ops("fault", self._op_fault)
         if truth_thread:
             self._thread = threading.Thread(target=self._truth_loop, name="sim-truth", daemon=True)
             self._thread.start()
@@ -262,6 +316,11 @@ class Simulator:
             self.server.stop()
         if self._tum is not None:
             self._tum.close()
+        if self._fault_log is not None:
+            self._log("counters", **self.fault_counters())
+            self._flush_log()
+            self._fault_log.close()
+            self._fault_log = None
 
     def push(self, dx: float, dy: float) -> None:
         with self.endpoint.locked() as t:
@@ -288,6 +347,73 @@ class Simulator:
         self.set_camera(req.camera)
         return OpsReply(verb="camera", ok=True, message=f"camera {req.camera}")
 
+    # --- faults ----------------------------------------------------------------------------------------------------
+    def inject_fault(self, spec: FaultSpec) -> str:
+        """Put a fault in force now (a wire fault for its duration; `battery` sets the charge). Returns what was done;
+        raises FaultError when it cannot be done here (a wire fault without the wire server)."""
+        if spec.name == "battery":
+            assert spec.battery_pct is not None
+            with self.endpoint.locked() as t:
+                self.model.advance(t)
+                self.drone.firmware.battery_percent = spec.battery_pct
+        else:
+            if self.server is None:
+                raise FaultError(f"{spec.name} is a wire fault: it needs the simulator on sockets (not the mock link)")
+            self.server.faults.start(spec)
+        self._log("fault", name=spec.name, spec=dataclasses.asdict(spec))
+        log.info("fault injected: %s", spec.describe())
+        return spec.describe()
+
+    def fault_counters(self) -> dict[str, int]:
+        """What the faults and the simulated network dropped so far."""
+        out: dict[str, int] = {}
+        if self.server is not None:
+            out.update(self.server.faults.counters.as_dict())
+            s = self.server
+            out.update(navdata_sent=s.navdata_sent, navdata_lost_network=s.navdata_lost, at_lost_network=s.at_lost,
+                       video_frames_dropped=s.video_stats.frames_dropped)  # fmt: skip
+        return out
+
+    def _op_fault(self, req: OpsRequest) -> OpsReply:
+        if req.fault is None:
+            return OpsReply(verb="fault", ok=False, message=f"fault: name one of {', '.join(FAULTS)}")
+        try:
+            spec = FaultSpec(
+                req.fault,
+                duration_s=req.duration_s if req.duration_s is not None else 1.0,
+                probability=req.probability,
+                rate_hz=req.rate_hz,
+                battery_pct=req.battery_pct,
+            )
+            return OpsReply(verb="fault", ok=True, message=self.inject_fault(spec))
+        except FaultError as exc:
+            return OpsReply(verb="fault", ok=False, message=str(exc))
+
+    def view_blocked(self) -> bool:
+        """The camera shows nothing a tracker could use: lens covered or frozen, video corrupted, WiFi cut."""
+        if self.model.camera_covered or self.model.camera_frozen:
+            return True
+        faults = self.server.faults if self.server is not None else None
+        return faults is not None and any(faults.active(n) is not None for n in ("video-corrupt", "wifi-cut"))
+
+    def _log(self, event: str, **fields: object) -> None:
+        if self._fault_log is not None:
+            self._log_lines.append(json.dumps({"event": event, "t_ns": time.time_ns(), **fields}))
+
+    def _log_pcmd(self, pcmd: Pcmd) -> None:
+        """Every PCMD that reached the drone (called by the endpoint under its lock: only queues a line)."""
+        self._log("pcmd", flag=pcmd.flag, roll=pcmd.roll, pitch=pcmd.pitch, gaz=pcmd.gaz, yaw=pcmd.yaw)
+
+    def _flush_log(self) -> None:
+        if self._fault_log is None:
+            return
+        if self.server is not None:
+            for spec in self.server.faults.pop_ended():
+                self._log("end", name=spec.name, counters=self.fault_counters())
+        while self._log_lines:
+            self._fault_log.write(self._log_lines.popleft() + "\n")
+        self._fault_log.flush()
+
     def _fire_events(self, t: float) -> None:
         while self.events and self.events[0].t_s <= t:
             ev = self.events.popleft()
@@ -298,6 +424,15 @@ class Simulator:
             if ev.camera is not None:
                 self.model.camera_covered = ev.camera == "covered"
                 self.model.camera_frozen = ev.camera == "frozen"
+            if ev.fault is not None:
+                if ev.fault.name == "battery":
+                    assert ev.fault.battery_pct is not None  # FaultSpec checks it
+                    self.drone.firmware.battery_percent = ev.fault.battery_pct  # the lock is held: set it here
+                elif self.server is not None:
+                    self.server.faults.start(ev.fault)
+                else:
+                    log.warning("scenario fault %s needs the wire server: ignored", ev.fault.name)
+                self._log("fault", name=ev.fault.name, spec=dataclasses.asdict(ev.fault))
             log.info("scenario event at %.2f s: %s", ev.t_s, ev)
 
     def truth_tick(self) -> None:
@@ -315,11 +450,17 @@ class Simulator:
             exposures = list(self._exposures)
             self._exposures.clear()
             poses = []
+            blocked = self.oracle is not None and self.view_blocked()
+            if blocked and t >= self._next_lost_s:  # a tracker that sees nothing says so, at the frame rate
+                self._next_lost_s = max(self._next_lost_s + FRAME_PERIOD_S, t)
+                self._frames += 1
+                ns = self.t0_wall_ns + round(t * 1e9)
+                poses.append(VisionPose(t_sample_ns=ns, frame_number=self._frames, quality="lost", source="oracle"))
             if self.oracle is not None:
-                for _, T_cam, t_mid in exposures:
+                for _, T_cam, t_mid in [] if blocked else exposures:
                     self._frames += 1
                     self.oracle.on_exposure(T_cam, t_mid, self.t0_wall_ns + round(t_mid * 1e9), self._frames)
-                poses = self.oracle.due(t)
+                poses += self.oracle.due(t)
         if self.bus is not None:
             self._truth_pub.put(truth_message(truth, self.t0_wall_ns))
             for ex, _, _ in exposures:
@@ -331,6 +472,7 @@ class Simulator:
         next_t = time.monotonic()
         while not self._stop.is_set():
             self.truth_tick()
+            self._flush_log()
             next_t += TRUTH_PERIOD_S
             self._stop.wait(max(0.0, next_t - time.monotonic()))
 

@@ -18,7 +18,9 @@ seeded RNG and implemented with delay queues, so no thread ever sleeps on a pack
 t (the model's values and the drone clock at t) and sent at t + latency; an AT datagram (or navdata trigger) read
 from the socket at r is applied at r + at latency; a video frame is rendered and encoded at its exposure time t,
 carries PaVE timestamp t on the drone clock and is written to the socket at t + video_latency_s. A datagram never
-overtakes the one before it (delays are clipped so each queue stays in order).
+overtakes the one before it (delays are clipped so each queue stays in order). On top, `faults` (a
+`services.sim.faults.WireFaults`) injects scripted faults packet by packet: navdata loss and bursts, a WiFi cut
+(nothing in either direction, the video stalled), corrupted video records, garbage datagrams and stream bytes.
 
 Threads (all started by `start()`, all joined by `stop()`; none blocks longer than `POLL_S`; names start with
 the `thread_prefix`):
@@ -69,6 +71,7 @@ import numpy.typing as npt
 from services.link import at, navdata, pave
 from services.link.errors import AtParseError, LinkProtocolError
 from services.link.navdata import ArdroneState, OptionTag
+from services.sim.faults import WireFaults
 
 logger = logging.getLogger(__name__)
 
@@ -754,6 +757,8 @@ class DroneEndpoint:
         self.navdata_client: tuple[str, int] | None = None  # where navdata goes (last trigger's source)
         self.config_dump_requests = 0  # AT*CTRL=n,4,0 applied
         self.video_stats = VideoStats()
+        # Called (under the lock: must not block) with every applied PCMD, e.g. to log what reached the drone.
+        self.on_pcmd: Callable[[Pcmd], None] | None = None
 
         self._lock = threading.Lock()
         self._control_requests: deque[bytes] = deque()  # config dumps for the tcp thread (under the lock)
@@ -928,6 +933,8 @@ class DroneEndpoint:
                 t=mono,
             )
             self.last_pcmd = pcmd
+            if self.on_pcmd is not None:
+                self.on_pcmd(pcmd)
             model.on_pcmd(
                 pcmd.flag, pcmd.roll, pcmd.pitch, pcmd.gaz, pcmd.yaw, t, psi=pcmd.psi, psi_accuracy=pcmd.psi_accuracy
             )
@@ -1133,6 +1140,7 @@ class DroneWireServer(DroneEndpoint):
         self.config_dumps_sent = 0  # dumps queued to a connected control-port client
         self.control_connections = 0  # TCP 5559 connections accepted
         self.ftp_sessions = 0  # TCP 5551 connections accepted
+        self.faults = WireFaults(seed)  # scripted faults (services/sim/faults.py), consulted packet by packet
 
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -1304,6 +1312,8 @@ class DroneWireServer(DroneEndpoint):
                 except OSError as exc:
                     logger.debug("AT recv: %s", exc)
                     break
+                if self.faults.drop_uplink(time.monotonic()):
+                    continue
                 due = channel.admit(time.monotonic())
                 if due is None:
                     self.at_lost += 1
@@ -1340,7 +1350,7 @@ class DroneWireServer(DroneEndpoint):
                 except OSError as exc:  # e.g. ICMP port unreachable from an earlier send
                     logger.debug("navdata recv: %s", exc)
                 else:
-                    due = uplink.admit(time.monotonic())
+                    due = None if self.faults.drop_uplink(time.monotonic()) else uplink.admit(time.monotonic())
                     if due is None:
                         self.at_lost += 1
                     else:
@@ -1362,11 +1372,20 @@ class DroneWireServer(DroneEndpoint):
                     next_build = now + 1.0 / tick.rate_hz
             while outbox and outbox[0][0] <= time.monotonic():
                 _, packet_out, to = outbox.popleft()
+                if self.faults.drop_navdata(time.monotonic()):
+                    continue
                 try:
                     sock.sendto(packet_out, to)
                     self.navdata_sent += 1
                 except OSError as exc:
                     logger.debug("navdata send to %s: %s", to, exc)
+            garbage = self.faults.garbage_datagrams(time.monotonic())
+            if garbage and (client := self.navdata_client) is not None:
+                for data in garbage:
+                    try:
+                        sock.sendto(data, client)
+                    except OSError as exc:
+                        logger.debug("garbage datagram to %s: %s", client, exc)
 
     # --- video ---------------------------------------------------------------------------------------------------
 
@@ -1380,6 +1399,7 @@ class DroneWireServer(DroneEndpoint):
         pending = bytearray()
         outbox: deque[tuple[float, bytes, bool]] = deque()  # (due monotonic, PaVE record, is IDR): encoded
         await_idr = False  # after a dropped record, P frames would not decode: wait for the next IDR
+        faults = self.faults
         next_frame = time.monotonic()
 
         def close_client() -> None:
@@ -1396,13 +1416,19 @@ class DroneWireServer(DroneEndpoint):
                 _, record, is_idr = outbox.popleft()
                 if client is None:
                     continue
+                now = time.monotonic()
+                if faults.video_blocked(now):  # a WiFi cut: the record never leaves the drone
+                    faults.count_video_dropped()
+                    await_idr = True
+                    continue
                 if is_idr:
                     await_idr = False
                 if await_idr or len(pending) > MAX_VIDEO_BACKLOG_BYTES:
                     await_idr = True
                     self.video_stats.frames_dropped += 1
                     continue
-                pending.extend(record)
+                pending.extend(faults.garbage_video(now))
+                pending.extend(faults.corrupt_record(record, now))
                 self.video_stats.frames_queued += 1
 
         try:
@@ -1419,7 +1445,8 @@ class DroneWireServer(DroneEndpoint):
                 wake = min(next_frame, outbox[0][0] if outbox else math.inf)
                 timeout = min(max(wake - time.monotonic(), 0.0), POLL_S)
                 rlist: list[socket.socket] = [listener] + ([client] if client is not None else [])
-                wlist: list[socket.socket] = [client] if client is not None and pending else []
+                stalled = faults.video_blocked(time.monotonic())
+                wlist: list[socket.socket] = [client] if client is not None and pending and not stalled else []
                 readable, writable, _ = select.select(rlist, wlist, [], timeout)
                 if listener in readable:
                     try:

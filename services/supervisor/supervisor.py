@@ -4,7 +4,9 @@ Role and threads: the main thread runs `Supervisor.run()`; one thread per child 
 an event on a queue; one thread per child copies its output to the run's single log stream with a `[name]`
 prefix (and to `run.log` in the run folder). The supervisor also holds the bus router (an in-process router-mode
 Zenoh session) so the services find each other, and a bus session of its own to watch liveliness tokens and to
-land the drone before stopping.
+land the drone before stopping. With `secure_dir` (`dronestab up --secure DIR`) the router runs the secure profile
+(TLS, mTLS, access control: dronestab/security.py) and every `dronestab` child gets `--secure DIR`, so it joins with
+its subcommand's role (link → `link`, view → `viewer`, mission → `operator`, ...); the supervisor is `supervisor`.
 
 Policy: a service that exits is restarted with bounded exponential backoff (0.5 s doubling to 8 s); one that
 exits more than `max_restarts` times within `restart_window_s` is reported and left down while the rest keep
@@ -110,8 +112,10 @@ class Supervisor:
         max_restarts: int = 5,
         restart_window_s: float = 60.0,
         out: TextIO | None = None,
+        secure_dir: Path | None = None,
     ) -> None:
         self.children = [_Child(s) for s in specs]
+        self.secure_dir = secure_dir  # secure bus: each dronestab child joins with its subcommand's role
         self.router_listen = router_listen
         self.connect = connect
         self.drone_id = drone_id
@@ -146,6 +150,8 @@ class Supervisor:
             for ep in self.connect:
                 argv += ["--connect", ep]
             argv += ["--drone-id", self.drone_id]
+            if self.secure_dir is not None:  # the child's identity is its subcommand's role (security.DEFAULT_IDENTITY)
+                argv += ["--secure", str(self.secure_dir)]
         return argv
 
     def _start(self, child: _Child) -> None:
@@ -200,9 +206,11 @@ class Supervisor:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self._log_file = (self.run_dir / "run.log").open("a")
         deadline = None if duration_s is None else time.monotonic() + duration_s
-        with open_router(self.router_listen):
+        identity = "supervisor" if self.secure_dir is not None else None
+        with open_router(self.router_listen, secure_dir=self.secure_dir):
             self.say("supervisor", f"bus router on {', '.join(self.router_listen)}; logs in {self.run_dir}/run.log")
-            bus = Bus.open(BusOptions(connect=self.connect), self.drone_id, "supervisor")
+            opts = BusOptions(connect=self.connect, secure_dir=self.secure_dir, identity=identity)
+            bus = Bus.open(opts, self.drone_id, "supervisor")
             rc = 1
             watch = self._watch_liveliness(bus)
             try:

@@ -29,6 +29,9 @@ scalar row ~40 us, a Transform3D ~120 us, an ellipsoid ~230 us, hence the per-en
 keyframe poses.
 If the inbox overflows (the logger fell behind) the video resumes at the next IDR instead of showing a broken picture.
 
+Sinks: `--save` an .rrd, `--serve` the in-process gRPC server on 127.0.0.1, `--spawn` a native viewer, `--web` the
+gRPC server plus the rerun web viewer on 127.0.0.1 (`services/viewer/web.py`) for a browser.
+
 Frames: world = map frame (z up, DESIGN.md); body x fwd, y left, z up; the camera frame of `T_map_cam` is taken as the
 computer-vision one (x right, y down, z forward), which is rerun's Pinhole default.
 """
@@ -68,6 +71,7 @@ from schemas.vision_pose import VisionPose
 from services.link.pave import FrameType
 from services.link.video_decode import NAL_IDR_SLICE, H264Decoder, iter_annexb_nal_types
 from services.viewer import blueprint as bp
+from services.viewer.web import DEFAULT_WEB_PORT, WebViewer, WebViewerError
 
 log = logging.getLogger(__name__)
 
@@ -784,18 +788,25 @@ def _rerun_executable() -> str | None:
 
 @dataclass(frozen=True)
 class Sinks:
-    """Where the recording goes; at least one of save, serve, spawn."""
+    """Where the recording goes; at least one of save, serve, spawn, web (web implies the gRPC server of serve)."""
 
     save: Path | None = None
     serve: bool = False
     serve_port: int = DEFAULT_SERVE_PORT
     spawn: bool = False
+    web: bool = False
+    web_port: int = DEFAULT_WEB_PORT
 
     def __post_init__(self) -> None:
-        if self.save is None and not self.serve and not self.spawn:
-            raise ViewerError("nothing to do: give --save FILE.rrd, --serve and/or --spawn")
+        if self.save is None and not self.serve and not self.spawn and not self.web:
+            raise ViewerError("nothing to do: give --save FILE.rrd, --serve, --web and/or --spawn")
         if not 1 <= self.serve_port <= 65534:
             raise ViewerError(f"serve port must be in [1, 65534], got {self.serve_port}")
+        if self.web:
+            if not 1 <= self.web_port <= 65535 or self.web_port == self.serve_port:
+                raise ViewerError(f"web port must be in [1, 65535] and differ from the serve port, got {self.web_port}")
+            if _rerun_executable() is None:
+                raise ViewerError("--web: no `rerun` executable beside this Python or on PATH (rerun-sdk)")
         if self.spawn:  # checked here, before the bus is opened (which waits for the router)
             if not _display_available():
                 raise ViewerError(
@@ -804,6 +815,11 @@ class Sinks:
                 )
             if _rerun_executable() is None:
                 raise ViewerError("--spawn: no `rerun` executable beside this Python or on PATH (rerun-sdk)")
+
+    @property
+    def grpc_url(self) -> str:
+        """The in-process gRPC server's URL (when serve or web)."""
+        return f"rerun+http://{LOOPBACK}:{self.serve_port}/proxy"
 
 
 def open_recording(drone_id: str, sinks: Sinks) -> tuple[rr.RecordingStream, list[str]]:
@@ -816,12 +832,12 @@ def open_recording(drone_id: str, sinks: Sinks) -> tuple[rr.RecordingStream, lis
         sinks.save.parent.mkdir(parents=True, exist_ok=True)
         out.append(rr.FileSink(str(sinks.save)))
         lines.append(f"recording to {sinks.save} (open with: rerun {sinks.save})")
-    if sinks.serve:
+    if sinks.serve or sinks.web:
         server = rr.GrpcServerSink(bind_ip=LOOPBACK, port=sinks.serve_port)
         out.append(server)
         lines.append(f"serving on {LOOPBACK} only: rerun --connect {server.uri}")
     if sinks.spawn:
-        port = sinks.serve_port + 1 if sinks.serve else DEFAULT_SERVE_PORT
+        port = sinks.serve_port + 1 if sinks.serve or sinks.web else DEFAULT_SERVE_PORT
         rr.spawn(port=port, connect=False, executable_path=_rerun_executable(), hide_welcome_screen=True)
         out.append(rr.GrpcSink(f"rerun+http://{LOOPBACK}:{port}/proxy"))
         lines.append(f"spawned a viewer on port {port}")
@@ -841,6 +857,14 @@ def run_viewer(
 ) -> int:
     """`dronestab view`: bridge one drone's bus to rerun until stopped or `duration_s`; print a summary."""
     rec, lines = open_recording(bus.drone_id, sinks)
+    web: WebViewer | None = None
+    if sinks.web:
+        try:
+            web = WebViewer.start(str(_rerun_executable()), sinks.grpc_url, sinks.web_port)
+        except WebViewerError as exc:
+            rec.disconnect()
+            raise ViewerError(str(exc)) from exc
+        lines.append(f"web viewer on {LOOPBACK} only: open {web.url}")
     for line in lines:
         say(f"viewer: {line}")
     bridge = Bridge(bus, rec, cfg)
@@ -850,6 +874,8 @@ def run_viewer(
     finally:
         rec.flush(timeout_sec=10.0)
         rec.disconnect()
+        if web is not None:
+            web.stop()
     counts = ", ".join(f"{t} {n}" for t, n in sorted(st.messages.items())) or "none"
     say(
         f"viewer: {st.wall_s:.1f} s; messages: {counts}; video units {st.video_units} "

@@ -28,7 +28,7 @@ from schemas.map_update import MapUpdate
 from services.vision.init import Initialiser, build_keyframe
 from services.vision.map import Camera, Map
 from services.vision.mapper import Mapper
-from services.vision.mapper_config import MapperConfig
+from services.vision.mapper_config import InitConfig, MapperConfig
 from services.vision.mapsync import map_to_update, pose_matrix
 
 log = logging.getLogger(__name__)
@@ -74,12 +74,14 @@ def relabel_keyframes(m: Map, mapping: dict[int, int]) -> None:
 
 
 class MapperCore:
-    def __init__(self, camera: Camera, mapper_config: MapperConfig | None = None):
+    def __init__(
+        self, camera: Camera, mapper_config: MapperConfig | None = None, init_config: InitConfig | None = None
+    ):
         self.camera = camera
         self.mapper_config = mapper_config
         self.map = Map()
         self.mapper: Mapper | None = None
-        self.initialiser = Initialiser()
+        self.initialiser = Initialiser(init_config)
         self._init1: KeyframeCandidate | None = None
         self.stats = MapperStats()
         self._reset_counter = 0

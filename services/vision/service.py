@@ -43,8 +43,10 @@ from schemas.ops import OpsReply, OpsRequest
 from schemas.video import VideoFrame
 from schemas.vision_pose import VisionPose
 from services.vision.camera import FovCamera
+from services.vision.config import TrackerConfig
 from services.vision.core import TrackerCore
 from services.vision.map import Camera
+from services.vision.mapper_config import InitConfig, MapperConfig
 
 log = logging.getLogger(__name__)
 
@@ -60,13 +62,19 @@ class VisionService:
     """The tracker process. `mapper_argv`: the mapper's command line (None: do not start one, e.g. in tests that
     run it themselves)."""
 
-    def __init__(self, bus: object, camera: Camera | None = None, mapper_argv: Sequence[str] | None = None):
+    def __init__(
+        self,
+        bus: object,
+        camera: Camera | None = None,
+        mapper_argv: Sequence[str] | None = None,
+        tracker_config: TrackerConfig | None = None,
+    ):
         from dronestab.bus import Bus
         from services.link.video_decode import H264Decoder
 
         assert isinstance(bus, Bus)
         self.bus = bus
-        self.core = TrackerCore(camera or FovCamera.ardrone2_front())
+        self.core = TrackerCore(camera or FovCamera.ardrone2_front(), tracker_config)
         self.lock = threading.Lock()
         self.init_answer = threading.Condition(self.lock)
         self.stopped = threading.Event()
@@ -229,9 +237,10 @@ class VisionService:
 
 
 def run_vision(bus: object, duration_s: float | None = None, stop: threading.Event | None = None,
-               mapper_argv: Sequence[str] | None = None, camera: object | None = None) -> int:  # fmt: skip
+               mapper_argv: Sequence[str] | None = None, camera: object | None = None,
+               tracker_config: TrackerConfig | None = None) -> int:  # fmt: skip
     """Run the tracker (and its mapper child) until stopped; 0 on a clean stop."""
-    svc = VisionService(bus, camera=camera, mapper_argv=mapper_argv)  # type: ignore[arg-type]
+    svc = VisionService(bus, camera=camera, mapper_argv=mapper_argv, tracker_config=tracker_config)  # type: ignore[arg-type]
     return run_until_stopped(svc, duration_s, stop)
 
 
@@ -248,7 +257,14 @@ class MapperService:
 
     IDLE_AFTER_S: Final = 0.5  # [s] quiet time before a global bundle adjustment
 
-    def __init__(self, bus: object, camera: Camera | None = None, watch_parent: bool = False):
+    def __init__(
+        self,
+        bus: object,
+        camera: Camera | None = None,
+        watch_parent: bool = False,
+        mapper_config: MapperConfig | None = None,
+        init_config: InitConfig | None = None,
+    ):
         from dronestab.bus import Bus
         from services.vision.mapper_core import MapperCore
 
@@ -256,7 +272,7 @@ class MapperService:
         self._parent = os.getppid() if watch_parent else None
         assert isinstance(bus, Bus)
         self.bus = bus
-        self.core = MapperCore(camera or FovCamera.ardrone2_front())
+        self.core = MapperCore(camera or FovCamera.ardrone2_front(), mapper_config, init_config)
         self.stopped = threading.Event()
         self._stop = threading.Event()
         self._q: queue.Queue[KeyframeCandidate] = queue.Queue(200)
@@ -327,8 +343,16 @@ def run_mapper(
     stop: threading.Event | None = None,
     watch_parent: bool = False,
     camera: object | None = None,
+    mapper_config: MapperConfig | None = None,
+    init_config: InitConfig | None = None,
 ) -> int:
     """Run the mapper until stopped (or, with `watch_parent`, until the process that started it is gone)."""
-    svc = MapperService(bus, camera=camera, watch_parent=watch_parent)  # type: ignore[arg-type]
+    svc = MapperService(
+        bus,
+        camera=camera,  # type: ignore[arg-type]
+        watch_parent=watch_parent,
+        mapper_config=mapper_config,
+        init_config=init_config,
+    )
     rc = run_until_stopped(svc, duration_s, stop)
     return 0 if svc._parent is not None and os.getppid() != svc._parent else rc

@@ -1,0 +1,569 @@
+"""`dronestab eval faults`: scripted, repeatable fault experiments during a hold on the simulator, against truth.
+
+Per fault (one `Plan`): a router in process, `dronestab sim` (with `--fault-log`, and `--oracle-vision` in oracle
+mode), the link, fusion, control (and vision in vision mode), each its own process as in `dronestab eval hold`;
+take off, hold (`ops/hold`; in vision mode after `ops/init`), settle, take the hold point from truth, then play the
+plan's steps — sim-only `ops/fault` and `ops/camera` requests, a push, garbage on every bus key from this process,
+an `ops/emergency` — and watch the bus until `observe_s` after the fault is over. One row per fault:
+
+- injected: what and when (s after the hold point was taken);
+- detected: the first flag that saw it, with its latency from the injection (link/status rate, connection, bad
+  packet or garbage counters, vision/pose `lost`, fusion/state `vision_lost`, a control/status hovering reason or
+  landing mode, navdata's emergency bit);
+- drone did: the control modes seen from the injection on (`hold`, `hold: hovering (...)`, `geofence`, `land`),
+  and the firmware's LOST_COM hover or a landing where they happened;
+- worst_m: the largest horizontal distance from the hold point against `sim/truth` from the injection to the end;
+- recovered_s: after the fault is over, how long until control is back in its own loop (hold, no hovering
+  reason) for good; for video faults also `tracking_back_s` (first non-lost pose after the view returns), for the
+  WiFi cut `reconnect_s` (first navdata after it) and `stale_commands` (PCMDs that reached the drone after the cut
+  carrying a control/command older than the link's 150 ms, from the simulator's PCMD log matched to the commands
+  on the bus);
+- lost: what the fault dropped (simulator fault counters) and what the services counted (link/status deltas, bad
+  bus messages from the log lines each service writes once per kind).
+
+- baseline_m: the worst error over the settled hold just before the injection (what it wanders without a fault).
+
+`ok` applies the issue's criteria to each row. The table goes to stdout, everything to `--json`.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import math
+import re
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dronestab.bus import Bus, BusOptions, open_router
+from schemas import ControlCommand, ControlStatus, FusionState, LinkStatus, Navdata, OpsRequest, SimTruth, VisionPose
+from services.eval.garbage import BusGarbage
+from services.eval.hold import HOLD_POINT_WINDOW_S, _free_port, _spawn, _stop
+from services.link.convert import command_to_pcmd
+from services.ops.mission import hold_here, init_map
+
+MODES = ("oracle", "vision")
+CLIMB_S = 2.0  # [s] after the take-off reply
+SETTLE_S = 4.0  # [s] hold before the hold point is taken
+STALE_COMMAND_MS = 150.0  # [ms] the link's command timeout: no older motion command may reach the drone
+TRACKING_BACK_S = 1.0  # [s] the issue's limit for the tracker after the view returns
+RESTORE_S = 2.0  # [s] the controller must be back in its loop within this after a fault ends (hold faults)
+TAKEOFF_ATTEMPTS = 3  # take-off asked again while the link reports no navdata yet
+NAVDATA_RATE_DROP = 0.9  # [-] a link/status rate below this fraction of the pre-fault rate flags navdata loss
+
+
+@dataclass(frozen=True)
+class Step:
+    """One action of a plan, `t_s` after the injection starts."""
+
+    t_s: float
+    action: str  # fault | camera | push | bus-garbage | emergency
+    fault: str = ""
+    duration_s: float = 0.0
+    probability: float | None = None
+    rate_hz: float | None = None
+    battery_pct: float | None = None
+    camera: str = ""
+    dy_m: float = 0.0
+
+
+@dataclass(frozen=True)
+class Plan:
+    name: str
+    what: str
+    steps: tuple[Step, ...]
+    window_s: float  # [s] from the injection until the fault is over
+    observe_s: float  # [s] watched after that
+    limit_m: float = math.nan  # worst horizontal error allowed (NaN: no error criterion)
+    expect: str = "hold"  # hold | land | emergency: what the drone must end doing
+    detectors: tuple[str, ...] = ()
+    video: bool = False  # the fault needs the real video stream (bytes to damage)
+    view: bool = False  # a video fault: measure tracking back after the view returns
+    control_args: tuple[str, ...] = ()
+    detect_from_s: float = 0.0  # [s] detection latency counted from this step time (the emergency request)
+
+
+def _fault(t: float, name: str, duration_s: float = 0.0, **kw: float) -> Step:
+    return Step(t, "fault", fault=name, duration_s=duration_s, **kw)  # type: ignore[arg-type]
+
+
+PLANS: dict[str, Plan] = {p.name: p for p in (
+    Plan("navdata-loss", "20 % of navdata packets lost for 8 s", (_fault(0, "navdata-loss", 8.0, probability=0.2),),
+         8.0, 4.0, 0.05, detectors=("navdata-rate", "control-hover")),
+    Plan("navdata-burst", "navdata cut 500 ms, three times 2 s apart",
+         tuple(_fault(t, "navdata-burst", 0.5) for t in (0.0, 2.0, 4.0)), 4.5, 4.0, 0.05,
+         detectors=("control-hover", "navdata-rate")),
+    Plan("video-freeze", "front camera frozen for 1 s", (Step(0, "camera", camera="frozen"),
+         Step(1.0, "camera", camera="normal")), 1.0, 4.0, 0.10, detectors=("vision-lost", "fusion-vision-lost"),
+         view=True),
+    Plan("video-black", "front camera black for 1 s", (Step(0, "camera", camera="covered"),
+         Step(1.0, "camera", camera="normal")), 1.0, 4.0, 0.10, detectors=("vision-lost", "fusion-vision-lost"),
+         view=True),
+    Plan("video-corrupt", "every H.264 record damaged for 1 s", (_fault(0, "video-corrupt", 1.0, probability=1.0),),
+         1.0, 4.0, 0.10, detectors=("vision-lost", "fusion-vision-lost"), video=True, view=True),
+    Plan("wifi-cut", "all drone traffic dropped both ways for 3 s", (_fault(0, "wifi-cut", 3.0),), 3.0, 6.0,
+         detectors=("link-disconnected", "control-hover")),
+    Plan("garbage-navdata", "50 random datagrams/s to the navdata port for 5 s",
+         (_fault(0, "garbage-navdata", 5.0, rate_hz=50.0),), 5.0, 3.0, 0.10, detectors=("navdata-bad",)),
+    Plan("garbage-video", "random bytes in the video stream, 20 chunks/s for 5 s",
+         (_fault(0, "garbage-video", 5.0, rate_hz=20.0),), 5.0, 3.0, 0.10, detectors=("video-garbage",), video=True),
+    Plan("garbage-bus", "bad payloads on every bus key, 20 rounds/s for 5 s", (Step(0, "bus-garbage", duration_s=5.0),),
+         5.0, 3.0, 0.10, detectors=("commands-rejected",)),
+    Plan("battery-low", "battery set to 10 %", (_fault(0, "battery", battery_pct=10.0),), 0.0, 12.0, expect="land",
+         detectors=("control-land",)),
+    Plan("geofence", "pushed 0.8 m out of a 0.5 m geofence", (Step(0, "push", dy_m=0.8),), 1.5, 12.0, expect="land",
+         detectors=("control-geofence", "control-land"), control_args=("--geofence-radius", "0.5")),
+    Plan("emergency", "ops/emergency during 20 % navdata loss + navdata garbage",
+         (_fault(0, "navdata-loss", 6.0, probability=0.2), _fault(0, "garbage-navdata", 6.0, rate_hz=50.0),
+          Step(2.0, "emergency")), 6.0, 2.0, expect="emergency", detectors=("navdata-emergency",), detect_from_s=2.0),
+)}  # fmt: skip
+FAULT_NAMES = tuple(PLANS)
+
+
+@dataclass(frozen=True)
+class FaultOptions:
+    faults: tuple[str, ...] = FAULT_NAMES
+    mode: str = "oracle"
+    seed: int = 0
+    scene: str = "college-room"
+    settle_s: float = SETTLE_S  # [s] hold before the hold point is taken
+    observe_scale: float = 1.0  # [-] multiplies every plan's observe_s (tests shorten it)
+
+    def __post_init__(self) -> None:
+        bad = [f for f in self.faults if f not in PLANS]
+        if bad:
+            raise ValueError(f"unknown fault(s) {', '.join(bad)}; known: {', '.join(FAULT_NAMES)}")
+        if self.mode not in MODES:
+            raise ValueError(f"mode {self.mode!r} must be one of {', '.join(MODES)}")
+        if not 0.1 <= self.observe_scale <= 10.0:
+            raise ValueError(f"observe_scale {self.observe_scale} must be in [0.1, 10]")
+
+
+@dataclass
+class FaultRow:
+    fault: str
+    ok: bool = False
+    message: str = ""
+    injected: str = ""
+    injected_at_s: float = math.nan  # [s] after the hold point was taken
+    detected_by: str = ""
+    detected_s: float = math.nan  # [s] injection → first flag
+    flags: dict[str, float] = field(default_factory=dict)  # every detector that fired → latency [s]
+    drone_did: str = ""
+    worst_m: float = math.nan
+    baseline_worst_m: float = math.nan  # [m] the same over the settled hold just before the fault (no fault)
+    error_end_m: float = math.nan
+    recovered_s: float = math.nan
+    tracking_back_s: float = math.nan
+    reconnect_s: float = math.nan
+    stale_commands: int = -1
+    pcmds_after: int = 0  # motion PCMDs that reached the drone after the WiFi cut
+    unmatched_pcmds: int = 0  # of those, how many match no control/command the evaluation saw on the bus
+    lost: dict[str, int] = field(default_factory=dict)
+    services_alive: bool = True
+
+
+@dataclass
+class _Streams:
+    truth: Any
+    status: Any
+    link: Any
+    pose: Any
+    fusion: Any
+    command: Any
+    nav: Any
+
+    @staticmethod
+    def open(bus: Bus) -> _Streams:
+        return _Streams(
+            truth=bus.subscribe_fifo("sim/truth", SimTruth, maxlen=100_000),
+            status=bus.subscribe_fifo("control/status", ControlStatus, maxlen=100_000),
+            link=bus.subscribe_fifo("link/status", LinkStatus, maxlen=1_000),
+            pose=bus.subscribe_fifo("vision/pose", VisionPose, maxlen=20_000),
+            fusion=bus.subscribe_fifo("fusion/state", FusionState, maxlen=100_000),
+            command=bus.subscribe_fifo("control/command", ControlCommand, maxlen=100_000),
+            nav=bus.subscribe_fifo("link/navdata", Navdata, maxlen=100_000),
+        )
+
+    def drain(self) -> dict[str, list[Any]]:
+        out: dict[str, list[Any]] = {}
+        for name in ("truth", "status", "link", "pose", "fusion", "command", "nav"):
+            q, items = getattr(self, name), []
+            while (m := q.get()) is not None:
+                items.append(m)
+            out[name] = items
+        return out
+
+
+def run_fault(plan: Plan, opts: FaultOptions, work: Path, say: Any = print) -> FaultRow:
+    """One fault experiment on a fresh stack."""
+    work.mkdir(parents=True, exist_ok=True)
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    address = f"127.0.0.{60 + (opts.seed * 13 + FAULT_NAMES.index(plan.name)) % 190}"
+    log = work / f"{plan.name}.log"
+    log.write_bytes(b"")
+    fault_log = work / f"{plan.name}.faults.jsonl"
+    video = plan.video or opts.mode == "vision"
+    procs = []
+    row = FaultRow(plan.name, injected=plan.what)
+    with open_router((endpoint,)):
+        sim = [
+            "sim",
+            "--scene",
+            opts.scene,
+            "--address",
+            address,
+            "--seed",
+            str(opts.seed),
+            "--fault-log",
+            str(fault_log),
+        ]
+        sim += ["--oracle-vision"] if opts.mode == "oracle" else []
+        sim += [] if video else ["--no-video"]
+        procs.append(_spawn(sim, endpoint, log))
+        procs.append(_spawn(["link", "--drone", address, "--navdata-mode", "full"] + ([] if video else ["--no-video"]),
+                            endpoint, log))  # fmt: skip
+        procs.append(_spawn(["fusion"], endpoint, log))
+        procs.append(_spawn(["control", *plan.control_args], endpoint, log))
+        if opts.mode == "vision":
+            procs.append(_spawn(["vision"], endpoint, log))
+        bus = Bus.open(BusOptions(connect=(endpoint,)), "ardrone", "eval", wait_s=10.0)
+        try:
+            commands = _fly(plan, opts, bus, row, say)
+            row.services_alive = all(p.poll() is None for p in procs)
+        finally:
+            bus.close()
+            _stop(procs)
+    _read_fault_log(fault_log, row, commands if plan.name == "wifi-cut" else None)
+    _count_bad_logs(log, row)
+    _judge(plan, row)
+    return row
+
+
+def _fly(plan: Plan, opts: FaultOptions, bus: Bus, row: FaultRow, say: Any) -> _Commands | None:
+    """Fly the experiment and measure what the bus shows; returns the motion commands published (for the stale
+    check against the simulator's PCMD log), None when it did not get that far."""
+    for service in ["sim", "link", "fusion", "control"] + (["vision"] if opts.mode == "vision" else []):
+        if not bus.wait_alive(service, 30.0):
+            row.message = f"{service} never came up"
+            return None
+    streams = _Streams.open(bus)
+    first, _ = bus.subscribe_latest("link/navdata", Navdata).wait_newer(0, timeout=20.0)
+    if first is None:
+        row.message = "no navdata reached the bus"
+        return None
+    for _ in range(TAKEOFF_ATTEMPTS):  # on a loaded machine navdata may stall for a moment at start
+        up = bus.request("takeoff", OpsRequest(verb="takeoff", timeout_s=15.0), timeout_s=16.0)
+        if up.ok or "no navdata" not in up.message:
+            break
+        time.sleep(1.0)
+    if not up.ok:
+        row.message = f"takeoff: {up.message}"
+        return None
+    time.sleep(CLIMB_S)
+    if opts.mode == "vision" and not (init := init_map(bus, lambda r: None)).ok:
+        row.message = f"init: {init.message}"
+        return None
+    hold = hold_here(bus, lambda r: None)
+    if not hold.ok:
+        row.message = f"hold: {hold.message}"
+        return None
+    time.sleep(opts.settle_s)
+    before = streams.drain()
+    truths = [t for t in before["truth"] if not t.camera_exposure]
+    if not truths:
+        row.message = "no ground truth"
+        return None
+    t_last = truths[-1].t_sample_ns
+    recent = [t.T_world_body.position for t in truths if t.t_sample_ns >= t_last - int(HOLD_POINT_WINDOW_S * 1e9)]
+    hold_xy = (float(np.mean([p.x for p in recent])), float(np.mean([p.y for p in recent])))
+    # The same measure over the settled hold before the fault: what the hold wanders without one.
+    settled = [t.T_world_body.position for t in truths if t.t_sample_ns >= t_last - int((opts.settle_s - 1.0) * 1e9)]
+    row.baseline_worst_m = max(math.hypot(p.x - hold_xy[0], p.y - hold_xy[1]) for p in settled)
+    base_link = before["link"][-1] if before["link"] else LinkStatus()
+    base_rate = float(np.median([s.navdata_rate_hz for s in before["link"][-3:]])) if before["link"] else 0.0
+    t0_ns = time.time_ns()
+    row.injected_at_s = opts.settle_s
+    say(f"  [{plan.name}] injecting: {plan.what}")
+    garbage_threads = _play(plan, bus, opts.seed, t0_ns, row)
+    t_end_ns = t0_ns + int((plan.window_s + plan.observe_s * opts.observe_scale) * 1e9)
+    time.sleep(max(0.0, (t_end_ns - time.time_ns()) / 1e9))
+    for th in garbage_threads:
+        th.join(timeout=10.0)
+    alive = bus.alive_services(timeout_s=1.0)
+    missing = {"sim", "link", "fusion", "control"} - alive
+    if missing:
+        row.services_alive = False
+        row.message = f"not alive on the bus: {', '.join(sorted(missing))}"
+    data = streams.drain()
+    drained_ns = time.time_ns()
+    bus.request("land", OpsRequest(verb="land", timeout_s=10.0), timeout_s=11.0)
+    _measure(plan, row, data, hold_xy, t0_ns, base_link, base_rate)
+    table = [(c.t_sample_ns, tuple(_f32(v) for v in p[1:])) for c in data["command"] if (p := command_to_pcmd(c))]
+    return _Commands(table, t0_ns + int(plan.window_s * 1e9), drained_ns)
+
+
+def _play(plan: Plan, bus: Bus, seed: int, t0_ns: int, row: FaultRow) -> list[threading.Thread]:
+    threads = []
+    for step in sorted(plan.steps, key=lambda s: s.t_s):
+        wait = (t0_ns + step.t_s * 1e9 - time.time_ns()) / 1e9
+        if wait > 0:
+            time.sleep(wait)
+        if step.action == "fault":
+            req = OpsRequest(verb="fault", fault=step.fault, duration_s=step.duration_s, probability=step.probability,
+                             rate_hz=step.rate_hz, battery_pct=step.battery_pct, timeout_s=2.0)  # fmt: skip
+            reply = bus.request("fault", req, timeout_s=3.0)
+        elif step.action == "camera":
+            reply = bus.request("camera", OpsRequest(verb="camera", camera=step.camera, timeout_s=2.0), timeout_s=3.0)  # type: ignore[arg-type]
+        elif step.action == "push":
+            reply = bus.request("push", OpsRequest(verb="push", dx=0.0, dy=step.dy_m, timeout_s=2.0), timeout_s=3.0)
+        elif step.action == "emergency":
+            reply = bus.request("emergency", OpsRequest(verb="emergency", timeout_s=3.0), timeout_s=4.0)
+            row.flags["emergency-reply-ok"] = float(reply.ok)
+        else:  # bus-garbage, from a thread of its own
+            garbage = BusGarbage(bus, seed)
+            row.lost["bus_garbage_sent"] = 0
+
+            def run(g: BusGarbage = garbage, d: float = step.duration_s) -> None:
+                row.lost["bus_garbage_sent"] = g.run(d).total
+                g.close()
+
+            th = threading.Thread(target=run, name="bus-garbage", daemon=True)
+            th.start()
+            threads.append(th)
+            continue
+        if not reply.ok:
+            row.message = f"{step.action} {step.fault or step.camera}: {reply.message}"
+    return threads
+
+
+def _first(items: list[Any], t0_ns: int, pred: Any, stamp: Any = lambda m: m.t_sample_ns) -> float:
+    """[s] after t0 of the first item (by its stamp) at or after t0 that satisfies pred; NaN if none."""
+    for m in items:
+        if stamp(m) >= t0_ns and pred(m):
+            return float(stamp(m) - t0_ns) / 1e9
+    return math.nan
+
+
+def _measure(
+    plan: Plan,
+    row: FaultRow,
+    d: dict[str, list[Any]],
+    hold_xy: tuple[float, float],
+    t0_ns: int,
+    base: LinkStatus,
+    base_rate: float,
+) -> None:
+    end_ns = t0_ns + int(plan.window_s * 1e9)
+    truth = [t for t in d["truth"] if not t.camera_exposure and t.t_sample_ns >= t0_ns]
+    if truth:
+        err = [
+            math.hypot(t.T_world_body.position.x - hold_xy[0], t.T_world_body.position.y - hold_xy[1]) for t in truth
+        ]
+        row.worst_m = max(err)
+        row.error_end_m = err[-1]
+    status, link, pose, fusion, nav = d["status"], d["link"], d["pose"], d["fusion"], d["nav"]
+    detectors = {
+        "navdata-rate": lambda: _first(link, t0_ns, lambda s: s.navdata_rate_hz < NAVDATA_RATE_DROP * base_rate),
+        "control-hover": lambda: _first(status, t0_ns, lambda s: bool(s.hovering_reason)),
+        "vision-lost": lambda: _first(pose, t0_ns, lambda p: p.quality == "lost", lambda p: p.t_pub_ns),
+        "fusion-vision-lost": lambda: _first(fusion, t0_ns, lambda s: s.vision_lost, lambda s: s.t_pub_ns),
+        "link-disconnected": lambda: _first(link, t0_ns, lambda s: not s.connected),
+        "navdata-bad": lambda: _first(link, t0_ns, lambda s: s.navdata_bad > base.navdata_bad),
+        "video-garbage": lambda: _first(link, t0_ns, lambda s: s.video_garbage_bytes > base.video_garbage_bytes),
+        "commands-rejected": lambda: _first(link, t0_ns, lambda s: s.commands_rejected > base.commands_rejected),
+        "control-land": lambda: _first(status, t0_ns, lambda s: s.mode == "land"),
+        "control-geofence": lambda: _first(status, t0_ns, lambda s: s.mode == "geofence"),
+        "navdata-emergency": lambda: _first(nav, t0_ns, lambda n: n.emergency, lambda n: n.t_pub_ns),
+    }
+    for name in plan.detectors:
+        latency = detectors[name]() - plan.detect_from_s
+        if math.isfinite(latency):
+            row.flags[name] = round(latency, 3)
+    fired = [(v, k) for k, v in row.flags.items() if k in detectors]
+    if fired:
+        row.detected_s, row.detected_by = min(fired)
+    # What the drone did: the control modes after the injection, in order of first appearance, with counts.
+    seen: collections.Counter[str] = collections.Counter()
+    for s in status:
+        if s.t_sample_ns >= t0_ns:
+            reason = re.split(r"[\d(:]", s.hovering_reason)[0].strip()  # "navdata 0.53 s old (...)" -> "navdata"
+            seen[f"{s.mode}: hovering ({reason})" if reason else s.mode] += 1
+    did = [f"{k} x{v}" for k, v in seen.items()][:5]
+    final = nav[-1] if nav else None
+    if final is not None and final.ctrl_state_name not in ("HOVERING", "FLYING"):
+        did.append(f"ends {final.ctrl_state_name}" + (" (EMERGENCY)" if final.emergency else ""))
+    row.drone_did = "; ".join(did)
+    # Recovered: the last status after the fault's end that is not "hold in our own loop", relative to the end.
+    if plan.expect == "hold":
+        bad = [s.t_sample_ns for s in status if s.t_sample_ns >= end_ns and (s.mode != "hold" or s.hovering_reason)]
+        row.recovered_s = (max(bad) - end_ns) / 1e9 if bad else 0.0
+        if status and status[-1].t_sample_ns < end_ns:
+            row.recovered_s = math.nan
+    if plan.view:
+        row.tracking_back_s = _first(pose, end_ns, lambda p: p.quality != "lost", lambda p: p.t_pub_ns)
+    if plan.name == "wifi-cut":
+        row.reconnect_s = _first(nav, end_ns, lambda n: True, lambda n: n.t_pub_ns)
+    last = link[-1] if link else base
+    for key in ("navdata_bad", "navdata_stale", "video_garbage_bytes", "commands_rejected", "hover_fallbacks"):
+        delta = getattr(last, key) - getattr(base, key)
+        if delta:
+            row.lost[f"link_{key}"] = delta
+
+
+def _f32(x: float) -> float:
+    return float(np.float32(x))
+
+
+@dataclass
+class _Commands:
+    table: list[tuple[int, tuple[float, ...]]]  # (t_sample ns, roll, pitch, gaz, yaw as the drone decodes them)
+    fault_end_ns: int
+    until_ns: int  # the commands were collected up to here: later PCMDs cannot be judged
+
+
+def stale_pcmds(
+    arrivals: Sequence[tuple[int, tuple[float, ...]]],
+    commands: Sequence[tuple[int, tuple[float, ...]]],
+    after_ns: int,
+    before_ns: int,
+) -> tuple[int, int, int]:
+    """(motion PCMDs that arrived between `after_ns` and `before_ns`, how many carried a control/command older
+    than STALE_COMMAND_MS at arrival, how many match no command seen on the bus). `arrivals`: (arrival ns, (roll,
+    pitch, gaz, yaw)) as the drone decoded them; `commands`: (t_sample ns, the same four values as float32) of the
+    commands published. A PCMD's command is the youngest one with its values sampled before the arrival."""
+    limit_ns = int(STALE_COMMAND_MS * 1e6)
+    by_values: dict[tuple[float, ...], list[int]] = collections.defaultdict(list)
+    for ts, v in commands:
+        by_values[v].append(ts)
+    n = stale = unmatched = 0
+    for t_ns, values in arrivals:
+        if not after_ns <= t_ns < before_ns:
+            continue
+        n += 1
+        sampled = [ts for ts in by_values.get(values, ()) if ts <= t_ns]
+        if not sampled:
+            unmatched += 1
+        elif t_ns - max(sampled) > limit_ns:
+            stale += 1
+    return n, stale, unmatched
+
+
+def _read_fault_log(path: Path, row: FaultRow, commands: _Commands | None) -> None:
+    if not path.exists():
+        return
+    arrivals: list[tuple[int, tuple[float, ...]]] = []
+    lost: dict[str, int] = {}
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue  # the last line of a killed simulator
+        if rec.get("event") == "pcmd" and rec.get("flag", 0) & 1:
+            arrivals.append((int(rec["t_ns"]), (rec["roll"], rec["pitch"], rec["gaz"], rec["yaw"])))
+        elif rec.get("event") in ("end", "counters"):
+            counters = rec.get("counters", rec)
+            lost = {k: int(v) for k, v in counters.items() if k not in ("event", "t_ns") and isinstance(v, int)}
+    for key in ("navdata_dropped", "uplink_dropped", "video_records_dropped", "video_records_corrupted",
+                "garbage_datagrams", "garbage_video_bytes"):  # fmt: skip
+        if lost.get(key):
+            row.lost[f"sim_{key}"] = lost[key]
+    if commands is not None:
+        row.pcmds_after, row.stale_commands, row.unmatched_pcmds = stale_pcmds(
+            arrivals, commands.table, commands.fault_end_ns, commands.until_ns
+        )
+
+
+_BAD_LINE = re.compile(r"dropping undecodable message on (\S+):")
+
+
+def _count_bad_logs(path: Path, row: FaultRow) -> None:
+    """Bad bus messages as the services logged them (once per topic and kind), and the firmware's LOST_COM."""
+    if not path.exists():
+        return
+    text = path.read_text(errors="replace")
+    kinds = len(_BAD_LINE.findall(text))
+    if kinds:
+        row.lost["bus_bad_kinds_logged"] = kinds
+    if "LOST_COM" in text:
+        row.drone_did = (row.drone_did + "; " if row.drone_did else "") + "firmware hovered (LOST_COM)"
+    if "Traceback" in text:
+        row.message = (row.message + "; " if row.message else "") + "a traceback in the service logs"
+
+
+def _judge(plan: Plan, row: FaultRow) -> None:
+    why = [row.message] if row.message else []
+    if not math.isfinite(row.worst_m):
+        why.append("no ground truth measured")
+    if math.isfinite(plan.limit_m) and row.worst_m > plan.limit_m:
+        why.append(f"worst {row.worst_m:.3f} m > {plan.limit_m:.2f} m")
+    if not row.detected_by:
+        why.append("not detected")
+    if not row.services_alive:
+        why.append("a service died")
+    if plan.expect == "hold" and not (math.isfinite(row.recovered_s) and row.recovered_s <= RESTORE_S):
+        why.append(f"hold not resumed within {RESTORE_S:.0f} s")
+    if plan.view and not row.tracking_back_s <= TRACKING_BACK_S:
+        why.append(f"tracking back {row.tracking_back_s:.2f} s > {TRACKING_BACK_S:.0f} s")
+    if plan.name == "wifi-cut":
+        if not math.isfinite(row.reconnect_s):
+            why.append("link never reconnected")
+        if row.stale_commands != 0:
+            why.append(f"{row.stale_commands} stale motion commands reached the drone")
+    if plan.expect == "land" and "ends LANDED" not in row.drone_did:
+        why.append("did not land")
+    if plan.expect == "emergency" and "EMERGENCY" not in row.drone_did:
+        why.append("no emergency")
+    row.ok = not why
+    row.message = "; ".join(why) if why else "ok"
+
+
+def format_table(rows: list[FaultRow], mode: str, scene: str) -> str:
+    def num(x: float, unit: str = "") -> str:
+        return f"{x:.2f}{unit}" if math.isfinite(x) else "-"
+
+    head = f"{'fault':<16} {'ok':<3} {'detected (latency)':<30} {'worst_m':>8} {'base_m':>7} {'recov_s':>8}"
+    head += "  drone did | lost"
+    lines = [f"faults during a hold in {scene}, mode {mode} (errors against ground truth)", head]
+    for r in rows:
+        det = f"{r.detected_by} ({r.detected_s:.2f} s)" if r.detected_by else "-"
+        extra = []
+        if math.isfinite(r.tracking_back_s):
+            extra.append(f"tracking back {r.tracking_back_s:.2f} s")
+        if math.isfinite(r.reconnect_s):
+            extra.append(f"reconnect {r.reconnect_s:.2f} s, {r.stale_commands} stale of {r.pcmds_after} PCMDs"
+                         + (f" ({r.unmatched_pcmds} unmatched)" if r.unmatched_pcmds else ""))  # fmt: skip
+        lost = ", ".join(f"{k} {v}" for k, v in r.lost.items())
+        did = r.drone_did + (f" [{'; '.join(extra)}]" if extra else "") + ("" if r.ok else f"  FAILED: {r.message}")
+        nums = f"{num(r.worst_m):>8} {num(r.baseline_worst_m):>7} {num(r.recovered_s):>8}"
+        lines.append(f"{r.fault:<16} {'yes' if r.ok else 'NO':<3} {det:<30} {nums}  {did} | {lost or '-'}")
+    return "\n".join(lines)
+
+
+def run_eval(opts: FaultOptions, out_json: Path | None, work: Path) -> int:
+    rows: list[FaultRow] = []
+    t0 = time.monotonic()
+    for i, name in enumerate(opts.faults, 1):
+        print(f"[{i}/{len(opts.faults)}] {name}: starting the stack ({time.monotonic() - t0:.0f} s)", flush=True)
+        row = run_fault(PLANS[name], opts, work, say=lambda s: print(s, flush=True))
+        rows.append(row)
+        print(f"[{i}/{len(opts.faults)}] {name}: {'ok' if row.ok else 'FAILED'}, worst {row.worst_m:.3f} m; "
+              f"{row.message}   ({time.monotonic() - t0:.0f} s)", flush=True)  # fmt: skip
+    print(format_table(rows, opts.mode, opts.scene))
+    if out_json is not None:
+        out_json.parent.mkdir(parents=True, exist_ok=True)
+        plans = {n: asdict(PLANS[n]) for n in opts.faults}
+        doc = {"options": asdict(opts), "plans": plans, "rows": [asdict(r) for r in rows]}
+        out_json.write_text(json.dumps(doc, indent=2, default=str) + "\n")
+    return 0 if all(r.ok for r in rows) else 1
+
+
+def main_args(args: Any) -> int:
+    opts = FaultOptions(faults=tuple(args.fault or FAULT_NAMES), mode=args.mode, seed=args.seed, scene=args.scene)
+    return run_eval(opts, args.json, args.work)
