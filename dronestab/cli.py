@@ -853,6 +853,8 @@ def build_parser() -> argparse.ArgumentParser:
     hold_p.add_argument("--json", type=Path, default=Path("out/eval/hold.json"))
     hold_p.add_argument("--plot", type=Path, help="PNG of the tracks and errors")
     hold_p.add_argument("--work", type=Path, default=Path("out/eval/logs"), help="per-run service logs")
+    hold_p.add_argument("--in-process", action="store_true",
+                        help="the oracle mode in one process, faster than real time")  # fmt: skip
     hold_p.set_defaults(func=cmd_eval)
     faults_p = ev_sub.add_parser("faults", help="scripted fault experiments during a hold: one row per fault")
     faults_p.add_argument("--fault", action="append", metavar="NAME", help="repeatable; default: every fault")

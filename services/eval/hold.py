@@ -343,6 +343,14 @@ def run_eval(opts: HoldOptions, out_json: Path | None, png: Path | None, work: P
 
 
 def main_args(args: Any) -> int:
+    if getattr(args, "in_process", False):
+        from services.eval.hold_inprocess import InprocessOptions, run_seeds
+
+        modes = set(args.mode or ("oracle",))
+        if modes != {"oracle"}:
+            raise SystemExit("eval hold --in-process models the oracle mode only (use --mode oracle)")
+        ip = InprocessOptions(scene=args.scene, push_m=args.push, duration_s=args.duration)
+        return run_seeds(ip, tuple(range(args.seeds)), args.json)
     opts = HoldOptions(
         scene=args.scene,
         modes=tuple(args.mode or ("onboard", "navdata", "oracle")),

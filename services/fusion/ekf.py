@@ -502,6 +502,18 @@ class FusionFilter:
                 L.counters.vision_reacquired += 1
             return
         L.consistent = 0
+        # Lost, and the poses now agree with each other but not with the estimate (it drifted on navdata through
+        # a gap in the poses, e.g. a burst of lost frames during a push): take vision back through the same
+        # inflated update as while tracking, instead of flying on the drifted estimate until the re-base.
+        if cfg.reacquire_inflated and L.rejected >= cfg.reacquire_frames:
+            inflated = self._inflate_on_consistent_rejections(s, z, R, y)
+            if inflated is not None:
+                self._apply(*inflated)
+                L.tracking = True
+                L.last_vision_fused_ns = s.t_ns
+                L.counters.vision_fused += 1
+                L.counters.vision_reacquired += 1
+                return
         if L.rejected >= cfg.vision_reset_frames:
             self._rebase_on_vision(z, R, frame_change=False)
 

@@ -86,7 +86,7 @@ class OracleVision:
         denom = n @ d
         with np.errstate(divide="ignore", invalid="ignore"):
             t = np.einsum("ij,ij->i", n, self._origins - o) / denom
-        hit = o + t[:, None] * d
+            hit = o + t[:, None] * d  # faces parallel to the ray: inf/nan, masked out below
         rel = hit - self._origins
         s = np.einsum("ij,ij->i", rel, self._u)
         r = np.einsum("ij,ij->i", rel, self._v)
