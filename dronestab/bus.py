@@ -131,8 +131,17 @@ class BusStats:
     _logged: set[tuple[str, str]] = field(default_factory=set)
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
+    @staticmethod
+    def kind_of(exc: Exception) -> str:
+        """What went wrong, without the particulars: the cause's type and its message with numbers, quoted values
+        and positions dropped (SchemaError's text is "Type: cause"), so one kind is logged once, not per sample."""
+        cause = exc.__cause__ if exc.__cause__ is not None else exc
+        text = str(exc).split(": ", 1)[1] if isinstance(exc, codec.SchemaError) and ": " in str(exc) else str(exc)
+        text = re.sub(r"`[^`]*`|'[^']*'|\d+", "#", text)
+        return f"{type(cause).__name__}:{text[:60]}"
+
     def count_bad(self, topic: str, exc: Exception) -> None:
-        kind = type(exc).__name__ + ":" + str(exc).split(":", 1)[0][:60]
+        kind = self.kind_of(exc)
         with self._lock:
             self.bad[topic] += 1
             first = (topic, kind) not in self._logged
@@ -219,10 +228,11 @@ class TypedPublisher(Generic[M]):
 class Bus:
     """One service's session on the bus: typed pub/sub under `dronestab/<drone_id>/`, ops queries, liveliness."""
 
-    def __init__(self, session: zenoh.Session, drone_id: str, service: str) -> None:
+    def __init__(self, session: zenoh.Session, drone_id: str, service: str, *, owns_session: bool = True) -> None:
         self.session = session
         self.drone_id = topics.validate_drone_id(drone_id)
         self.service = service
+        self._owns_session = owns_session  # False for a `sibling`: close() leaves the shared session open
         self.stats = BusStats()
         self._closables: list[object] = []
         self._token = session.liveliness().declare_token(topics.alive_key(drone_id, service))
@@ -252,6 +262,12 @@ class Bus:
                     log.warning("%s: waiting for the bus router at %s", service, where)
                     next_note = time.monotonic() + 10.0
         return cls(session, drone_id, service)
+
+    def sibling(self, drone_id: str) -> Bus:
+        """The same service for another drone on this bus's session (one process serving several drones, e.g. the
+        viewer of `--drone-id d2 --drone-id d3`): its own keys, liveliness token and ops pool; closing it leaves the
+        session to its owner, who must outlive it."""
+        return Bus(self.session, drone_id, self.service, owns_session=False)
 
     def key(self, topic: str) -> str:
         return topics.key(self.drone_id, topic)
@@ -412,7 +428,8 @@ class Bus:
         try:
             self._token.undeclare()
         finally:
-            self.session.close()
+            if self._owns_session:
+                self.session.close()
 
     def __enter__(self) -> Bus:
         return self

@@ -14,10 +14,11 @@ The test, every `map_check_step_s`, over the last `map_check_window_s` (horizont
 no vertical speed): e = |d_vision − d_navdata| > `map_check_abs_tolerance_m` + `map_check_rel_tolerance` ·
 max(|d_vision|, |d_navdata|). A map is refused after `map_check_windows` consecutive failing windows (≈ window +
 (n − 1)·step of disagreement: 2.5 s by default), and stays refused: a new map (another `reset_counter`) starts
-afresh. A hold barely moves, so it never triggers; the runaway the guard exists for does at ~0.2 m/s. The tunables
-(FusionConfig `map_check_*`) are engineering estimates from the simulator's sensor model (services/sim/config.py)
-and ANCHORS.md's optical-flow figures, left generous so that a navdata dropout over untextured floor (velocity 0
-while a 20 cm push moves the drone) does not refuse a good map.
+afresh. No verdict is given on a window with a hole in navdata (a WiFi cut: the drone drifts on its own while
+navdata says nothing). A hold barely moves, so it never triggers; the runaway the guard exists for does at
+~0.2 m/s. The tunables (FusionConfig `map_check_*`) are engineering estimates from the simulator's sensor model
+(services/sim/config.py) and ANCHORS.md's optical-flow figures, left generous so that a navdata dropout over
+untextured floor (velocity 0 while a 20 cm push moves the drone) does not refuse a good map.
 """
 
 from __future__ import annotations
@@ -28,6 +29,8 @@ from collections import deque
 from dataclasses import dataclass, field
 
 from services.fusion.config import FusionConfig
+
+NAVDATA_GAP_S = 0.3  # [s] navdata further apart than this is a hole (15 Hz demo mode: 67 ms): no verdict across it
 
 
 @dataclass
@@ -54,6 +57,7 @@ class MapConsistency:
     _nav_t: list[int] = field(default_factory=list)  # navdata times [ns] (ascending)
     _nav_d: list[tuple[float, float]] = field(default_factory=list)  # integrated world displacement [m]
     _vis: deque[tuple[int, float, float]] = field(default_factory=deque)  # (t_ns, x, y) of the current map
+    _gaps: deque[tuple[int, int]] = field(default_factory=deque)  # navdata holes (last before, first after) [ns]
     _map: int | None = None
     _next_ns: int = 0
 
@@ -66,7 +70,9 @@ class MapConsistency:
         else:
             dt = (t_ns - self._nav_t[-1]) * 1e-9
             x0, y0 = self._nav_d[-1]
-            d = (x0 + vx_world * dt, y0 + vy_world * dt) if flying and dt < 0.5 else (x0, y0)
+            d = (x0 + vx_world * dt, y0 + vy_world * dt) if flying and dt < NAVDATA_GAP_S else (x0, y0)
+            if dt >= NAVDATA_GAP_S:
+                self._gaps.append((self._nav_t[-1], t_ns))
         self._nav_t.append(t_ns)
         self._nav_d.append(d)
         horizon = t_ns - round(3.0 * self.config.map_check_window_s * 1e9)
@@ -102,6 +108,16 @@ class MapConsistency:
         w_ns = round(cfg.map_check_window_s * 1e9)
         while len(self._vis) > 2 and self._vis[1][0] <= t_ns - w_ns:
             self._vis.popleft()
+        while self._gaps and self._gaps[0][1] < t_ns - 2 * w_ns:
+            self._gaps.popleft()
+        if any(a < t_ns and b > self._vis[0][0] for a, b in self._gaps):
+            # navdata has a hole in this window (a WiFi cut, a stalled link): its integral says nothing about the
+            # motion there. Start the comparison afresh after the hole.
+            end = max(b for a, b in self._gaps if a < t_ns)
+            while self._vis and self._vis[0][0] <= end:
+                self._vis.popleft()
+            self.failing = 0
+            return False
         t0, x0, y0 = self._vis[0]
         if t_ns - t0 < 0.9 * w_ns or t_ns < self._next_ns:
             return False

@@ -33,6 +33,7 @@ WAIT_SERVICES_S = 60.0  # [s] how long to wait for the needed services' liveline
 CLIMB_S = 2.0  # [s] after the take-off reply, the firmware's climb settles
 SETTLE_S = 4.0  # [s] hold before the push
 INIT_ATTEMPTS = 3  # map initialisations tried before the mission gives up
+INIT_RETRY_PAUSE_S = 1.0  # [s] between two init attempts (the drone settles, a stale state passes)
 HOLD_RETRY_S = 10.0  # [s] how long a refused hold is asked again after the map initialisation
 VISION_USED_WAIT_S = 5.0  # [s] after the map is made, how long fusion may take to use the visual pose
 
@@ -69,10 +70,13 @@ class _Step(Exception):
 
 
 def init_map(bus: Any, on_reply: Callable[[OpsReply], None], attempts: int = INIT_ATTEMPTS) -> OpsReply:
-    """`ops/init` (the control's map-initialisation maneuver), retried when refused; after a success, wait
+    """`ops/init` (the control's map-initialisation maneuver), retried `INIT_RETRY_PAUSE_S` apart when refused or
+    failed; after a success, wait
     (bounded) until fusion uses the new map — it takes the visual pose after a few consistent frames, and `hold`
     needs that. Every reply goes to `on_reply`; returns the last."""
-    for _ in range(attempts):
+    for i in range(attempts):
+        if i:
+            time.sleep(INIT_RETRY_PAUSE_S)  # a refusal is instant (e.g. a state a moment old): let it pass
         reply: OpsReply = bus.request(
             "init", OpsRequest(verb="init", timeout_s=40.0, requester=bus.service), timeout_s=41.0
         )

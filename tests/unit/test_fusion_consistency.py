@@ -108,3 +108,26 @@ def test_control_hovers_on_a_refused_map_and_says_why() -> None:
     assert "disagrees with navdata" in a.hover_vision
     ok = msgspec.structs.replace(st, vision_refused=False, vision_used=True, vision_lost=False)
     assert Safety(SafetyConfig()).assess(ok, nav, T0 + 10 * MS).hover_vision == ""
+
+
+def _cut(hole: bool) -> MapConsistency:
+    """A 3 s WiFi cut: the drone drifts 0.4 m/s on its own, vision sees it. `hole`: navdata is missing during the
+    cut (as it is); else navdata reports zero velocity throughout (what a filter integrating across the hole sees)."""
+    mc = MapConsistency(FusionConfig())
+    for k in range(int(8.0 * 200)):
+        t = T0 + k * 5 * MS
+        ts = k * 0.005
+        if not (hole and 3.0 <= ts < 6.0):
+            mc.add_navdata(t, 0.0, 0.0, True)
+        if k % 7 == 0 and ts > 0.135:
+            tv = t - 135 * MS
+            sv = (tv - T0) * 1e-9
+            mc.add_vision(tv, 0.0, 0.4 * min(max(sv - 3.0, 0.0), 3.0), 0)
+    return mc
+
+
+def test_a_hole_in_navdata_gives_no_verdict_across_it() -> None:
+    mc = _cut(hole=True)
+    assert not mc.refused
+    assert mc.comparisons >= 4  # verdicts before and after the hole
+    assert _cut(hole=False).refused == {0}  # the same drift against a navdata that claims no motion is refused
