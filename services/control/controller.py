@@ -201,6 +201,7 @@ class Controller:
         self._commanding = False  # the last tick sent a motion or hover command
         self._paused = False  # the running behaviour waits out a safety hover
         self._vision_mode_since_ns: int | None = None  # since when vision-based modes fly without a break
+        self._vision_used_ns: int | None = None  # the last tick whose state had vision_used
         self._sequence = 0
         self.emergency = False
 
@@ -213,6 +214,8 @@ class Controller:
         self._last_tick_ns = now_ns
         if state is not None:
             self._detect_reset(state)
+            if state.vision_used:
+                self._vision_used_ns = now_ns
         self.state, self.nav = state, nav
         current = self.queue.peek()
         # Vision lost before a vision-based mode took over (e.g. right after the map initialisation) does not count.
@@ -373,11 +376,19 @@ class Controller:
         age = (now_ns - state.t_sample_ns) / NS_PER_S
         if age > c.max_state_age_s:
             return f"the fusion state is {age:.2f} s old (> {c.max_state_age_s:.2f} s)"
+        if needs_map and c.require_map and state.vision_refused:
+            return "the visual map disagrees with navdata (fusion refused it): run ops/init again"
         if needs_map and c.require_map and not state.vision_used:
-            return (
-                "the visual map does not exist yet (fusion reports vision not used): run ops/init first "
-                "(or configure require_map = false to fly on navdata alone)"
-            )
+            # A moment without vision (fusion re-taking the pose after a new map, a dropped frame) is not "no map":
+            # the same bound as the safety rule that would hover a vision-based mode.
+            since = None if self._vision_used_ns is None else (now_ns - self._vision_used_ns) / NS_PER_S
+            if since is None:
+                return (
+                    "the visual map does not exist yet (fusion reports vision not used): run ops/init first "
+                    "(or configure require_map = false to fly on navdata alone)"
+                )
+            if since > c.max_vision_lost_s:
+                return f"vision lost for {since:.1f} s (> {c.max_vision_lost_s:.1f} s): fusion runs on navdata alone"
         return ""
 
     def request(self, req: OpsRequest, now_ns: int) -> Ticket:

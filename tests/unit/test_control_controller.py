@@ -8,6 +8,7 @@ import dataclasses
 import math
 from concurrent.futures import Future
 
+import msgspec
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -415,14 +416,35 @@ def test_goto_refused_outside_the_geofence_and_before_the_map() -> None:
     assert not t.accepted and "above the geofence altitude" in t.message
     t = rig.request(verb="goto", x=1.0, y=0.0)
     assert not t.accepted and "x, y and z" in t.message
-    rig.tick(vision=False)
-    t = rig.request(verb="goto", x=1.0, y=0.0, z=1.0)
+    fresh = Rig()
+    fresh.tick(vision=False)
+    t = fresh.request(verb="goto", x=1.0, y=0.0, z=1.0)
     assert not t.accepted and "map does not exist" in t.message
     rig.tick(vision=True)
     t = rig.request(verb="goto", x=1.0, y=0.0, z=1.0, yaw=0.5)
     assert t.accepted and t.done is not None and not t.done.done()
     out = rig.tick()
     assert out.status.mode == "goto" and out.status.target is not None and out.status.target.x == 1.0
+
+
+def test_a_moment_without_vision_is_not_no_map_but_a_long_loss_or_a_refused_map_is() -> None:
+    """Right after a new map fusion may drop the visual pose for a few frames: hold is still granted. Vision lost
+    longer than the safety bound, or a map fusion refused, is refused with the reason."""
+    rig = Rig()
+    rig.tick(vision=True)
+    for _ in range(5):  # 0.17 s without vision
+        rig.tick(vision=False)
+    assert rig.request(verb="hold").accepted
+    rig2 = Rig()
+    rig2.tick(vision=True)
+    for _ in range(60):  # 2 s > max_vision_lost_s 1.5 s
+        rig2.tick(vision=False)
+    t = rig2.request(verb="hold")
+    assert not t.accepted and "vision lost for 2.0 s" in t.message, t.message
+    refused = msgspec.structs.replace(fstate(rig2.now + DT_NS), vision_used=False, vision_refused=True)
+    rig2.tick(refused)
+    t = rig2.request(verb="hold")
+    assert not t.accepted and "disagrees with navdata" in t.message
 
 
 def test_hold_before_the_map_allowed_when_configured() -> None:
