@@ -37,6 +37,9 @@ class OpsRequest(Message, frozen=True, kw_only=True):
     yaw: Annotated[float | None, doc("[rad] goto target")] = None
     dx: Annotated[float | None, doc("[m] push displacement (simulator)")] = None
     dy: Annotated[float | None, doc("[m] push displacement (simulator)")] = None
+    baseline_m: Annotated[
+        float | None, doc("[m] init: the sideways baseline to fly (default: the control's InitConfig)")
+    ] = None
     camera: Annotated[
         Literal["normal", "covered", "frozen"] | None, doc("camera fault to simulate (simulator only)")
     ] = None

@@ -25,6 +25,7 @@ slower `xy_unpredicted` gains fly: the loop then carries the whole measurement d
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from concurrent.futures import Future
@@ -182,6 +183,7 @@ class Ticket:
 
 
 LANDING_PROGRAMS = frozenset({"land", "geofence"})
+INIT_BASELINE_RANGE_M = (0.02, 1.0)  # [m] an ops/init baseline_m must lie in ± this (room to fly, parallax)
 
 
 class Controller:
@@ -402,7 +404,7 @@ class Controller:
         if req.verb == "goto":
             return self._request_goto(req, now_ns)
         if req.verb == "init":
-            return self._request_init(now_ns)
+            return self._request_init(req, now_ns)
         return Ticket(False, f"control does not serve ops/{req.verb}")
 
     def _target_from(self, req: OpsRequest) -> Target:
@@ -454,10 +456,16 @@ class Controller:
             program.result,
         )
 
-    def _request_init(self, now_ns: int) -> Ticket:
+    def _request_init(self, req: OpsRequest, now_ns: int) -> Ticket:
         if why := self._refusal(now_ns, needs_map=False):
             return Ticket(False, why)
-        steps = init_program_steps(self.ops, self.cfg.init, self.cfg.goto)
+        init = self.cfg.init
+        if req.baseline_m is not None:
+            lo, hi = INIT_BASELINE_RANGE_M
+            if not lo <= abs(req.baseline_m) <= hi:
+                return Ticket(False, f"init: baseline {req.baseline_m:.3f} m outside ±[{lo:.2f}, {hi:.2f}] m")
+            init = dataclasses.replace(init, baseline_right_m=req.baseline_m)
+        steps = init_program_steps(self.ops, init, self.cfg.goto)
         program = Program("init", steps, then=Hold())
         self.queue.replace(program, "map initialisation requested")
         return Ticket(True, "map initialisation started", program.result)

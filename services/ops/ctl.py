@@ -42,8 +42,12 @@ def build_request(verb: str, words: list[str], timeout_s: float) -> OpsRequest:
         if len(values) != 2:
             raise ValueError("usage: dronestab ctl push DX DY   (metres, world frame; simulator only)")
         return OpsRequest(verb="push", dx=values[0], dy=values[1], timeout_s=timeout_s, requester="cli")
+    if verb == "init" and len(values) == 1:
+        return OpsRequest(verb="init", baseline_m=values[0], timeout_s=timeout_s, requester="cli")
     if values:
-        raise ValueError(f"dronestab ctl {verb} takes no arguments")
+        raise ValueError(
+            f"dronestab ctl {verb} takes no arguments" + (" (init: [BASELINE_M])" if verb == "init" else "")
+        )
     return OpsRequest(verb=verb, timeout_s=timeout_s, requester="cli")  # type: ignore[arg-type]
 
 

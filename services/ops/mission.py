@@ -34,6 +34,7 @@ CLIMB_S = 2.0  # [s] after the take-off reply, the firmware's climb settles
 SETTLE_S = 4.0  # [s] hold before the push
 INIT_ATTEMPTS = 3  # map initialisations tried before the mission gives up
 INIT_RETRY_PAUSE_S = 1.0  # [s] between two init attempts (the drone settles, a stale state passes)
+INIT_BASELINE_GROWTH_M = 0.10  # [m] after n failed manoeuvres the next flies (n + 1) x this sideways (paper: 10 cm)
 HOLD_RETRY_S = 10.0  # [s] how long a refused hold is asked again after the map initialisation
 VISION_USED_WAIT_S = 5.0  # [s] after the map is made, how long fusion may take to use the visual pose
 
@@ -74,15 +75,21 @@ def init_map(bus: Any, on_reply: Callable[[OpsReply], None], attempts: int = INI
     failed; after a success, wait
     (bounded) until fusion uses the new map — it takes the visual pose after a few consistent frames, and `hold`
     needs that. Every reply goes to `on_reply`; returns the last."""
+    failed = 0
     for i in range(attempts):
         if i:
             time.sleep(INIT_RETRY_PAUSE_S)  # a refusal is instant (e.g. a state a moment old): let it pass
+        # After a manoeuvre that failed (too little parallax in a far scene, too few points tracked), fly a longer
+        # baseline: 1, 2, 3 x the control's default sideways move.
+        baseline = None if failed == 0 else INIT_BASELINE_GROWTH_M * (failed + 1)
         reply: OpsReply = bus.request(
-            "init", OpsRequest(verb="init", timeout_s=40.0, requester=bus.service), timeout_s=41.0
+            "init", OpsRequest(verb="init", baseline_m=baseline, timeout_s=40.0, requester=bus.service), timeout_s=41.0
         )
         on_reply(reply)
         if reply.ok:
             break
+        if not reply.message.startswith("refused"):
+            failed += 1
     if reply.ok:
         fusion = bus.subscribe_latest("fusion/state", FusionState)
         deadline = time.monotonic() + VISION_USED_WAIT_S

@@ -571,3 +571,22 @@ def test_controller_commands_stay_in_range(seq, goto) -> None:
             c = out.command
             for v in (c.roll, c.pitch, c.yaw_rate, c.vz):
                 assert -1.0 <= v <= 1.0 and math.isfinite(v)
+
+
+def test_init_takes_a_requested_baseline_within_its_range() -> None:
+    """ops/init with `baseline_m` (the mission's retry after a failed manoeuvre in a far scene) flies that
+    sideways baseline; one outside ±[0.02, 1] m is refused with the range."""
+    cfg = dataclasses.replace(ControlConfig(), init=InitConfig(settle_min_s=0.1))
+    rig = Rig(cfg, FakePort(answer=True, message="kf"))
+    here = sv(yaw=math.pi / 2)  # facing world +y: right is world +x
+    rig.tick(fstate(rig.now + DT_NS, here, vision=False))
+    t = rig.request(verb="init", baseline_m=1.5)
+    assert not t.accepted and "outside ±[0.02, 1.00] m" in t.message
+    assert rig.request(verb="init", baseline_m=0.3).accepted
+    targets = []
+    for _ in range(30):
+        out = rig.tick(fstate(rig.now + DT_NS, here, vision=False))
+        if out.status.target is not None:
+            targets.append(out.status.target)
+    goal = targets[-1]
+    assert (goal.x, goal.y) == pytest.approx((0.30, 0.0), abs=1e-9)
