@@ -204,7 +204,7 @@ def cmd_control(args: argparse.Namespace) -> int:
     cfg: ControlConfig = _given(base, rate_hz=args.rate_hz, safety=safety)
     stop = _stop_event()
     with Bus.open(_bus_options(args), args.drone_id, SERVICE_NAME) as bus:  # type: ignore[arg-type]
-        return int(run_control(cfg, bus, duration_s=args.duration, stop=stop))
+        return int(run_control(cfg, bus, duration_s=args.duration, stop=stop, resume_file=args.resume_file))
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
@@ -236,7 +236,8 @@ def cmd_ctl(args: argparse.Namespace) -> int:
 def cmd_up(args: argparse.Namespace) -> int:
     from services.supervisor.supervisor import ServiceSpec, Supervisor, dronestab_argv
 
-    listen = tuple(args.listen or ("tcp/127.0.0.1:7447",))
+    # --connect without --listen: join that router (one `dronestab router` for several drones), start none here.
+    listen = tuple(args.listen or (() if args.connect else ("tcp/127.0.0.1:7447",)))
     connect = tuple(args.connect or listen)
     specs: list[ServiceSpec] = []
     if args.fake_drone:
@@ -247,21 +248,27 @@ def cmd_up(args: argparse.Namespace) -> int:
         specs.append(ServiceSpec("sim", dronestab_argv("sim", "--scene", args.sim, "--address", address)))
     else:
         address = args.drone
-    run_dir = args.run_dir or Path("out/runs") / time.strftime("%Y%m%d-%H%M%S")
+    run_dir = args.run_dir or Path("out/runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{args.drone_id}"
     if args.sim:
         sim_argv = [*list(specs[-1].argv), "--seed", str(args.seed), "--truth-file", str(run_dir / "truth.tum")]
         if args.oracle_vision:
             sim_argv.append("--oracle-vision")
+        if args.no_video:
+            sim_argv.append("--no-video")
         specs[-1] = ServiceSpec("sim", tuple(sim_argv))
     link_argv = ["link", "--drone", address]
     if not args.fake_drone:
         link_argv += ["--navdata-mode", "full"]  # 200 Hz navdata for the filter
+    if args.no_video:
+        link_argv.append("--no-video")
     specs.append(ServiceSpec("link", dronestab_argv(*link_argv)))
     if not args.fake_drone:
         if not args.oracle_vision:
             specs.append(ServiceSpec("vision", dronestab_argv("vision")))
         specs.append(ServiceSpec("fusion", dronestab_argv("fusion")))
-        specs.append(ServiceSpec("control", dronestab_argv("control")))
+        # A killed control's successor resumes its hold from this note (services/control/resume.py).
+        resume = str(run_dir / "control-resume.json")
+        specs.append(ServiceSpec("control", dronestab_argv("control", "--resume-file", resume)))
     if args.record:
         specs.append(ServiceSpec("viewer", dronestab_argv("view", "--save", str(args.record))))
     if args.mcap:
@@ -365,6 +372,23 @@ def cmd_eval_faults(args: argparse.Namespace) -> int:
     from services.eval import faults
 
     return int(faults.main_args(args))
+
+
+def cmd_eval_soak(args: argparse.Namespace) -> int:
+    from services.eval import soak
+
+    return int(soak.main_args(args))
+
+
+def cmd_eval_record_check(args: argparse.Namespace) -> int:
+    from dronestab.bus import Bus
+    from services.recorder.counts import run_record_check
+
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    with Bus.open(_bus_options(args), args.drone_id, "record-check", wait_s=10.0) as bus:  # type: ignore[arg-type]
+        return run_record_check(args.mcap, bus, sys.stdout, args.duration, stop)
 
 
 def cmd_fusion(args: argparse.Namespace) -> int:
@@ -512,6 +536,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from services.fusion import bench as fusion_bench
 
         return int(fusion_bench.main(argv))
+    if args.what == "flood":
+        from dronestab.bench import flood as flood_bench
+
+        argv += ["--rate", str(args.rate), "--seconds", str(args.seconds), "--processes", str(args.processes)]
+        return int(flood_bench.main(argv))
     if args.what == "vision":
         from dronestab.bench import vision as vision_bench
 
@@ -519,6 +548,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
             argv += ["--frames", str(args.frames)]
         if args.peer is not None:
             argv += ["--peer", args.peer]
+        if args.flight:
+            argv += ["--flight", str(args.flight)]
         return int(vision_bench.main(argv))
     raise SystemExit(f"unknown benchmark {args.what}")
 
@@ -542,9 +573,17 @@ def cmd_view(args: argparse.Namespace) -> int:
         web_port=args.web_port,
     )
     cfg = ViewerConfig(video=args.video)
+    ids: list[str] = args.drone_id or []
+    if args.all and ids:
+        raise ValueError("--all logs every drone on the bus: give it or --drone-id, not both")
     stop = _stop_event()
-    with Bus.open(_bus_options(args), args.drone_id, SERVICE_NAME) as bus:  # type: ignore[arg-type]
-        return run_viewer(bus, sinks, cfg, duration_s=args.duration, stop=stop)
+    home = ids[0] if ids else "ardrone"  # with --all the viewer's own token sits under the default id (as `record`)
+    with Bus.open(_bus_options(args), home, SERVICE_NAME) as bus:  # type: ignore[arg-type]
+        if len(ids) <= 1 and not args.all:  # one drone: its paths as they are (`world/...`)
+            return run_viewer(bus, sinks, cfg, duration_s=args.duration, stop=stop)
+        from services.viewer.drones import run_drones_viewer
+
+        return run_drones_viewer(bus, None if args.all else ids, sinks, cfg, duration_s=args.duration, stop=stop)
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -721,6 +760,8 @@ def build_parser() -> argparse.ArgumentParser:
     control.add_argument("--geofence-radius", type=float, help="[m] from the world origin (default 3)")
     control.add_argument("--geofence-altitude", type=float, help="[m] above the floor (default 2.5)")
     control.add_argument("--duration", type=float, help="[s] stop after this long")
+    control.add_argument("--resume-file", type=Path, metavar="FILE.json",
+                         help="keep a note of the hold here; a restarted control resumes a fresh one")  # fmt: skip
     _add_bus_args(control)
     control.set_defaults(func=cmd_control)
 
@@ -790,14 +831,16 @@ def build_parser() -> argparse.ArgumentParser:
     target.add_argument("--sim", metavar="SCENE", help="fly the simulator in SCENE (e.g. college-room)")
     target.add_argument("--drone", default="192.168.1.1", help="fly the real drone at this address")
     target.add_argument("--fake-drone", action="store_true", help="the scripted fake drone (protocol tests)")
-    up.add_argument("--sim-address", default="127.0.0.1", help="loopback address of the simulated drone")
+    up.add_argument("--sim-address", "--address", default="127.0.0.1",
+                    help="loopback address of the simulated drone (127.0.0.N for drone N)")  # fmt: skip
     up.add_argument("--record", type=Path, metavar="FILE.rrd", help="also record a rerun recording")
     up.add_argument("--mcap", type=Path, metavar="FILE.mcap", help="also record every bus message to MCAP")
     up.add_argument("--duration", type=float, help="[s] land and stop after this long")
     up.add_argument("--drone-id", default="ardrone", help="key prefix dronestab/<id>/")
     up.add_argument("--listen", action="append", metavar="ENDPOINT", help="router endpoint (tcp/127.0.0.1:7447)")
-    up.add_argument("--connect", action="append", metavar="ENDPOINT", help="endpoint the services connect to")
-    up.add_argument("--run-dir", type=Path, help="where run.log goes (default out/runs/<time>)")
+    up.add_argument("--connect", action="append", metavar="ENDPOINT",
+                    help="endpoint the services connect to; alone (no --listen): join that router")  # fmt: skip
+    up.add_argument("--run-dir", type=Path, help="where run.log goes (default out/runs/<time>-<drone id>)")
     up.add_argument("--secure", type=Path, metavar="DIR", help="secure bus: TLS + mTLS + access control, each "
                     "service with its role's certificate from `dronestab certs DIR`")  # fmt: skip
     up.add_argument("--seed", type=int, default=0, help="simulator seed (with --sim)")
@@ -806,6 +849,8 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="the simulator's stand-in vision/pose (with --sim; not the product)",
     )
+    up.add_argument("--no-video", action="store_true", help="no front camera: sim renders none, link opens none "
+                    "(with --oracle-vision: the cheap stack)")  # fmt: skip
     up.add_argument("--mission", choices=MISSIONS, help="fly a scripted mission; the run ends when it does")
     up.add_argument("--push", type=float, default=0.2, help="[m] the mission's sideways push (simulator)")
     up.add_argument("--hold", type=float, help="[s] how long the mission holds (default 20)")
@@ -865,6 +910,23 @@ def build_parser() -> argparse.ArgumentParser:
     faults_p.add_argument("--json", type=Path, default=Path("out/eval/faults.json"))
     faults_p.add_argument("--work", type=Path, default=Path("out/eval/faults"), help="per-fault logs")
     faults_p.set_defaults(func=cmd_eval_faults)
+    soak_p = ev_sub.add_parser("soak", help="one long hold: memory growth, restarts, map size, error per window")
+    soak_p.add_argument("--minutes", type=float, default=30.0, help="[min] of holding (default 30; 2 for a check)")
+    soak_p.add_argument("--mode", choices=("vision", "oracle"), default="vision",
+                        help="the real vision (default) or the simulator's stand-in pose")  # fmt: skip
+    soak_p.add_argument("--scene", default="college-room")
+    soak_p.add_argument("--seed", type=int, default=0, help="simulator seed")
+    soak_p.add_argument("--push-every", type=float, default=0.0, metavar="MIN",
+                        help="[min] push 20 cm sideways this often (default 0: no push, a pure hold)")  # fmt: skip
+    soak_p.add_argument("--json", type=Path, default=Path("out/eval/soak.json"))
+    soak_p.add_argument("--work", type=Path, default=Path("out/eval/soak"), help="run.log, truth.tum, cpu.json")
+    soak_p.set_defaults(func=cmd_eval_soak)
+    rc_p = ev_sub.add_parser("record-check", help="count every bus message beside a running recorder, then compare "
+                             "with its MCAP file (per key, and control/command's sequence)")  # fmt: skip
+    rc_p.add_argument("mcap", type=Path, metavar="FILE.mcap", help="the file the recorder is writing")
+    rc_p.add_argument("--duration", type=float, help="[s] stop counting after this long (default: the recorder's end)")
+    _add_bus_args(rc_p)
+    rc_p.set_defaults(func=cmd_eval_record_check)
 
     router = sub.add_parser("router", help="a Zenoh router (hub of the bus; every service connects to it)")
     router.add_argument(
@@ -889,11 +951,15 @@ def build_parser() -> argparse.ArgumentParser:
     _add_bus_introspection(sub)
 
     bench = sub.add_parser("bench", help="benchmarks (print a table, write JSON)")
-    bench.add_argument("what", choices=("link", "sim", "fusion", "vision"))
+    bench.add_argument("what", choices=("link", "sim", "fusion", "vision", "flood"))
     bench.add_argument("--quick", action="store_true", help="fewer repetitions")
     bench.add_argument("--json", type=Path, help="where to write the JSON results")
     bench.add_argument("--frames", type=int, help="vision: length of the rendered sequence (default 360)")
     bench.add_argument("--peer", choices=("orbslam3",), help="vision: also run a peer SLAM on the same frames")
+    bench.add_argument("--flight", type=float, default=0.0, metavar="M", help="vision: fly an M-metre loop, no hover")
+    bench.add_argument("--rate", type=float, default=10_000.0, help="[msg/s] flood: the flood rate (default 10000)")
+    bench.add_argument("--seconds", type=float, default=20.0, help="[s] flood: each phase (default 20)")
+    bench.add_argument("--processes", type=int, default=1, help="flood: flooder processes sharing the rate")
     bench.set_defaults(func=cmd_bench)
 
     demo = sub.add_parser("demo", help="the main job: sim + link processes, scripted take-off, hover, landing")
@@ -910,7 +976,10 @@ def build_parser() -> argparse.ArgumentParser:
     docs.add_argument("--check", action="store_true", help="only check they are current (exit 1 if not)")
     docs.set_defaults(func=cmd_docs)
 
-    view = sub.add_parser("view", help="the rerun viewer bridge: log the bus (video, map, poses, series) to rerun")
+    view = sub.add_parser(
+        "view", help="the rerun viewer bridge: log the bus (video, map, poses, series) to rerun",
+        conflict_handler="resolve",
+    )  # fmt: skip
     view.add_argument("--save", type=Path, metavar="FILE.rrd", help="write the recording to this file")
     view.add_argument("--serve", action="store_true", help="serve gRPC on 127.0.0.1 for `rerun --connect`")
     view.add_argument("--serve-port", type=int, default=9876, help="port for --serve (default 9876)")
@@ -925,6 +994,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     view.add_argument("--duration", type=float, help="[s] stop after this long")
     _add_bus_args(view)
+    view.add_argument("--drone-id", action="append", metavar="ID", help="the drone to log (default ardrone); "
+                      "repeat for several in one recording, each under /<ID>/")  # fmt: skip
+    view.add_argument("--all", action="store_true", help="every drone whose link is on the bus, each under /<ID>/")
     view.set_defaults(func=cmd_view)
     rec = sub.add_parser("record", help="record the bus to an MCAP file; --info FILE: what a recording holds")
     rec.add_argument("file", type=Path, metavar="FILE.mcap")

@@ -66,7 +66,8 @@ Image = npt.NDArray[np.uint8]
 CAMERA = FovCamera.ardrone2_front()
 PEER_DIR = Path("/work/shared/peers/orbslam3")
 SEQUENCE_VERSION = 2  # bump when the trajectory or rendering changes (invalidates the cache)
-TARGETS = {"track_median_ms": 10.0, "track_p99_ms": 25.0, "map_points": 300, "local_ba_ms": 150.0}
+TARGETS = {"track_median_ms": 10.0, "track_p99_ms": 25.0, "map_points": 300, "local_ba_ms": 150.0,
+           "hold_position_rms_mm": 15.0, "flight_position_rms_mm": 30.0}  # fmt: skip
 PTAM_LOCAL_BA_MS = 170.0  # Klein & Murray 2007, 5 keyframes x 1000 points
 
 
@@ -91,6 +92,11 @@ class SequenceSpec:
     push_s: float = 2.0  # out in half of it, back in the other half
     push_at: float = 0.45  # the push starts at this fraction of the hover
     exposure_s: float = 0.02  # motion-blur exposure of the push frames
+    # A flight instead of the hover (`--flight M`): after the init, one elliptical loop of this path length [m]
+    # (semi-axes right : forward = 4 : 3, so 5 m is 0.9 m right / 0.68 m forward and back) from rest to rest, no
+    # sway, yaw or push; the drone tilts with its acceleration. 0: the hover.
+    flight_m: float = 0.0
+    flight_speed_m_s: float = 0.25  # [m/s] mean speed along the loop (peak ~1.6x)
 
     def key(self) -> str:
         """Cache key: every field, the version and the trajectory code (editing it re-renders)."""
@@ -113,12 +119,25 @@ def _smoothstep(s: float) -> float:
     return 0.5 - 0.5 * math.cos(math.pi * s)
 
 
+def flight_semi_axes(path_m: float) -> tuple[float, float]:
+    """(a, b) [m] of the ellipse with b = 0.75 a whose perimeter (Ramanujan) is `path_m`."""
+    a, b = 1.0, 0.75
+    perim = math.pi * (3 * (a + b) - math.sqrt((3 * a + b) * (a + 3 * b)))
+    return path_m / perim * a, path_m / perim * b
+
+
 def _offset(spec: SequenceSpec, t: float) -> tuple[FloatArray, float]:
     """Camera offset from the take-off pose at time t [s]: (right, forward, up) [m] and yaw [rad]."""
     t_init = spec.init_frames / spec.fps
     right = spec.init_baseline_m * _smoothstep(t / t_init)
     off = np.array([right, 0.0, 0.0])
     yaw = 0.0
+    if t > t_init and spec.flight_m > 0.0:
+        a, b = flight_semi_axes(spec.flight_m)
+        theta = 2.0 * math.pi * _smoothstep((t - t_init) / (spec.flight_m / spec.flight_speed_m_s))
+        off[0] += a * (1.0 - math.cos(theta))
+        off[1] += b * math.sin(theta)
+        return off, yaw
     if t > t_init:
         tau = t - t_init
         ramp = _smoothstep(tau / 1.0)  # sway fades in over the first second of the hover
@@ -513,6 +532,11 @@ def run_peer(seq: dict[str, Any], spec: SequenceSpec, cache_dir: Path) -> dict[s
 # --- the whole benchmark ----------------------------------------------------------------------------------------------
 
 
+def flight_frames(spec: SequenceSpec) -> int:
+    """Frames for the init, the loop and 1 s at rest after it."""
+    return spec.init_frames + round((spec.flight_m / spec.flight_speed_m_s + 1.0) * spec.fps)
+
+
 def run(
     out_json: Path | None,
     frames: int = 360,
@@ -521,10 +545,15 @@ def run(
     peer: str | None = None,
     cache_dir: Path | None = None,
     config: TrackerConfig | None = None,
+    flight_m: float = 0.0,
+    hover_s: float = 0.0,
 ) -> dict[str, Any]:
     t_start = time.monotonic()
     cache = cache_dir if cache_dir is not None else REPO_ROOT / "out" / "bench"
     spec = SequenceSpec(frames=frames)
+    if flight_m > 0.0:
+        spec = SequenceSpec(flight_m=flight_m, push_m=0.0)
+        spec = SequenceSpec(frames=flight_frames(spec), flight_m=flight_m, push_m=0.0)
     cfg = config or TrackerConfig()
     result: dict[str, Any] = {
         **result_header("vision", quick),
@@ -541,6 +570,11 @@ def run(
     result["truth_map"] = run_truth_map(seq, spec, cfg)
     result["baselines"] = bench_baselines(seq["images"], cfg, 60 if quick else 200)
     result["bundle"] = bench_bundle(1 if quick else 5)
+    from dronestab.bench import vision_mapper  # the mapper's epipolar search and the long hover
+
+    result["epipolar"] = vision_mapper.bench_epipolar(seq, spec.init_frames, 1 if quick else 3)
+    if hover_s > 0:
+        result["hover"] = vision_mapper.bench_hover(hover_s)
     if peer == "orbslam3":
         result["peer"] = {"name": "orbslam3", **run_peer(seq, spec, cache)}
         if traj is not None and len(traj[0]) >= 3:
@@ -601,6 +635,12 @@ def format_table(r: dict[str, Any]) -> str:
                         else ""))  # fmt: skip
     acc = p.get("accuracy")
     if acc:
+        if sq.get("flight_m", 0.0) > 0.0:
+            target, what = tg["flight_position_rms_mm"], f"a {sq['flight_m']:.1f} m flight"
+        else:
+            target, what = tg["hold_position_rms_mm"], f"a {sq['frames'] / sq['fps']:.0f} s hold with a push"
+        lines.append(f"   pose vs truth over {what}: raw position RMS {acc['position_rms_mm']:.1f} mm, target <= "
+                     f"{target:.0f} mm {_ok(acc['position_rms_mm'], target)}")  # fmt: skip
         lines += [
             f"   position vs truth (mm): raw RMS {acc['position_rms_mm']:.1f} / max {acc['position_max_mm']:.1f}; "
             f"SE(3)-aligned RMS {acc['aligned_rms_mm']:.1f} / max {acc['aligned_max_mm']:.1f}; Sim(3) RMS "
@@ -664,6 +704,9 @@ def format_table(r: dict[str, Any]) -> str:
                 f"{d.get('steady_median_ms')} ms, {d.get('process_cpu_cores')} cores, other load "
                 f"{d.get('foreign_cpu_cores')} cores, ORB-1000 calibration {d.get('calib_cv2_orb1000_ms')} ms",
             ]
+    from dronestab.bench import vision_mapper
+
+    lines += vision_mapper.format_lines(r)
     return "\n".join(lines)
 
 
@@ -673,12 +716,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=None, help="sequence length (default 360; --quick 120)")
     ap.add_argument("--quick", action="store_true", help="fewer frames and repetitions")
     ap.add_argument("--peer", choices=("orbslam3",), help="also run this peer on the same frames")
+    ap.add_argument("--hover", type=float, default=0.0, metavar="S",
+                    help="also hover S simulated seconds with a keyframe a second, with and without keyframe "
+                    "culling (map size, mapper time; dronestab/bench/vision_mapper.py)")  # fmt: skip
+    ap.add_argument("--flight", type=float, default=0.0, metavar="M",
+                    help="fly an elliptical loop of M metres after the init instead of the hover")  # fmt: skip
     args = ap.parse_args(argv)
     frames = args.frames if args.frames is not None else (120 if args.quick else 360)
     if frames < 20:
         ap.error("--frames must be >= 20 (the initialisation takes 11)")
+    if not 0.0 <= args.flight <= 20.0:
+        ap.error(f"--flight must be in [0, 20] m, got {args.flight}")
     np.seterr(all="ignore")
-    r = run(args.json, frames, quick=args.quick, peer=args.peer)
+    if args.hover < 0:
+        ap.error(f"--hover must be >= 0 s, got {args.hover}")
+    r = run(args.json, frames, quick=args.quick, peer=args.peer, flight_m=args.flight, hover_s=args.hover)
     print(format_table(r))
     print(f"\nwrote {args.json}")
     return 0
