@@ -550,6 +550,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
             argv += ["--peer", args.peer]
         if args.flight:
             argv += ["--flight", str(args.flight)]
+        if args.hover:
+            argv += ["--hover", str(args.hover)]
         return int(vision_bench.main(argv))
     raise SystemExit(f"unknown benchmark {args.what}")
 
@@ -957,6 +959,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--frames", type=int, help="vision: length of the rendered sequence (default 360)")
     bench.add_argument("--peer", choices=("orbslam3",), help="vision: also run a peer SLAM on the same frames")
     bench.add_argument("--flight", type=float, default=0.0, metavar="M", help="vision: fly an M-metre loop, no hover")
+    bench.add_argument("--hover", type=float, default=0.0, metavar="S",
+                       help="vision: also a long synthetic hover, keyframe culling on and off")  # fmt: skip
     bench.add_argument("--rate", type=float, default=10_000.0, help="[msg/s] flood: the flood rate (default 10000)")
     bench.add_argument("--seconds", type=float, default=20.0, help="[s] flood: each phase (default 20)")
     bench.add_argument("--processes", type=int, default=1, help="flood: flooder processes sharing the rate")

@@ -11,6 +11,7 @@ to `dronestab/*/` (every drone id).
 | link       | link/navdata, link/video, link/status       | takeoff land emergency   | –           | link           |
 |            |                                             | trim calibrate_magneto   |             |                |
 | vision     | vision/pose, vision/keyframe, vision/map    | keyframe                 | –           | vision, mapper |
+|            | vision/stats                                |                          |             |                |
 | fusion     | fusion/state                                | –                        | –           | fusion         |
 | control    | control/command, control/status             | hold goto init           | keyframe    | control        |
 | sim        | sim/truth, vision/pose (`--oracle-vision`)  | push camera fault        | –           | sim            |
@@ -78,7 +79,7 @@ GRANTS: Final[dict[str, Grant]] = {
         alive=("link",),
     ),
     VISION: Grant(
-        publish=(topics.VISION_POSE, topics.VISION_KEYFRAME, topics.VISION_MAP),
+        publish=(topics.VISION_POSE, topics.VISION_KEYFRAME, topics.VISION_MAP, topics.VISION_STATS),
         serve=("keyframe",),
         alive=("vision", "mapper"),
     ),

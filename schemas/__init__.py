@@ -14,6 +14,7 @@ from schemas.link_status import LinkStatus
 from schemas.map_update import MapUpdate
 from schemas.navdata import Navdata
 from schemas.ops import OpsReply, OpsRequest
+from schemas.point_stats import PointStats
 from schemas.sim_truth import SimTruth
 from schemas.video import VideoFrame
 from schemas.vision_pose import VisionPose
@@ -29,6 +30,7 @@ __all__ = [
     "Navdata",
     "OpsReply",
     "OpsRequest",
+    "PointStats",
     "Pose",
     "Quat",
     "SchemaError",

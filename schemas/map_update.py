@@ -25,9 +25,10 @@ class MapUpdate(Message, frozen=True, kw_only=True):
         default_factory=list
     )
     scale: Annotated[float, doc("[m per map unit] metric scale estimate (1 when metric)")] = 1.0
-    event: Annotated[Literal["snapshot", "init", "init_failed", "keyframe", "bundle", "reset"], doc("what changed")] = (
-        "snapshot"
-    )
+    event: Annotated[
+        Literal["snapshot", "init", "init_failed", "keyframe", "bundle", "reset", "cull"],
+        doc("what changed (cull: points removed after the tracker's vision/stats)"),
+    ] = "snapshot"
     message: Annotated[str, doc("human-readable detail (why an initialisation failed)")] = ""
     # Per point, for the tracker's patch warps (empty in a viewer-only snapshot):
     point_source_kf: Annotated[list[int], doc("keyframe id the point's patch comes from")] = msgspec.field(

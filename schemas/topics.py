@@ -18,6 +18,7 @@ from schemas.link_status import LinkStatus
 from schemas.map_update import MapUpdate
 from schemas.navdata import Navdata
 from schemas.ops import OpsReply, OpsRequest, OpsVerb
+from schemas.point_stats import PointStats
 from schemas.sim_truth import SimTruth
 from schemas.video import VideoFrame
 from schemas.vision_pose import VisionPose
@@ -31,6 +32,7 @@ LINK_STATUS: Final = "link/status"
 VISION_POSE: Final = "vision/pose"
 VISION_KEYFRAME: Final = "vision/keyframe"
 VISION_MAP: Final = "vision/map"
+VISION_STATS: Final = "vision/stats"
 FUSION_STATE: Final = "fusion/state"
 CONTROL_COMMAND: Final = "control/command"
 CONTROL_STATUS: Final = "control/status"
@@ -43,6 +45,7 @@ TOPICS: Final[dict[str, type[Message]]] = {
     VISION_POSE: VisionPose,
     VISION_KEYFRAME: KeyframeCandidate,
     VISION_MAP: MapUpdate,
+    VISION_STATS: PointStats,
     FUSION_STATE: FusionState,
     CONTROL_COMMAND: ControlCommand,
     CONTROL_STATUS: ControlStatus,

@@ -47,6 +47,7 @@ KNOWN_PUBLISHERS: Mapping[str, tuple[str, ...]] = {
     topics.VISION_POSE: ("vision", "sim", "link"),  # sim / mock link with --oracle-vision publish a stand-in
     topics.VISION_KEYFRAME: ("vision",),
     topics.VISION_MAP: ("mapper",),
+    topics.VISION_STATS: ("vision",),
     topics.FUSION_STATE: ("fusion",),
     topics.CONTROL_COMMAND: ("control", "teleop"),
     topics.CONTROL_STATUS: ("control",),

@@ -3,8 +3,10 @@
 Role and threads: the main thread runs `Supervisor.run()`; one thread per child waits on its exit and turns it into
 an event on a queue; one thread per child copies its output to the run's single log stream with a `[name]`
 prefix (and to `run.log` in the run folder). The supervisor also holds the bus router (an in-process router-mode
-Zenoh session) so the services find each other, and a bus session of its own to watch liveliness tokens and to
-land the drone before stopping. With `secure_dir` (`dronestab up --secure DIR`) the router runs the secure profile
+Zenoh session) so the services find each other — unless `router_listen` is empty: then everything joins a router
+that runs elsewhere (`dronestab up --connect EP` without `--listen`, one `dronestab router` for several drones, each
+stack under its own `--drone-id`) — and a bus session of its own to watch liveliness tokens and to land the drone
+before stopping. With `secure_dir` (`dronestab up --secure DIR`) the router runs the secure profile
 (TLS, mTLS, access control: dronestab/security.py) and every `dronestab` child gets `--secure DIR`, so it joins with
 its subcommand's role (link → `link`, view → `viewer`, mission → `operator`, ...); the supervisor is `supervisor`.
 
@@ -26,6 +28,7 @@ import sys
 import threading
 import time
 from collections import deque
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -105,7 +108,7 @@ class Supervisor:
         self,
         specs: list[ServiceSpec],
         *,
-        router_listen: tuple[str, ...],
+        router_listen: tuple[str, ...],  # () = no router here: join the one at `connect`
         connect: tuple[str, ...],
         drone_id: str,
         run_dir: Path,
@@ -207,8 +210,10 @@ class Supervisor:
         self._log_file = (self.run_dir / "run.log").open("a")
         deadline = None if duration_s is None else time.monotonic() + duration_s
         identity = "supervisor" if self.secure_dir is not None else None
-        with open_router(self.router_listen, secure_dir=self.secure_dir):
-            self.say("supervisor", f"bus router on {', '.join(self.router_listen)}; logs in {self.run_dir}/run.log")
+        with open_router(self.router_listen, secure_dir=self.secure_dir) if self.router_listen else nullcontext():
+            where = f"bus router on {', '.join(self.router_listen)}" if self.router_listen else (
+                f"no router of its own: the services join the bus at {', '.join(self.connect)}")  # fmt: skip
+            self.say("supervisor", f"{where}; drone id {self.drone_id}; logs in {self.run_dir}/run.log")
             opts = BusOptions(connect=self.connect, secure_dir=self.secure_dir, identity=identity)
             bus = Bus.open(opts, self.drone_id, "supervisor")
             rc = 1

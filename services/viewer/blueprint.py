@@ -10,6 +10,7 @@ bridge logs):
 - `camera/<front|bottom>` the video (an H.264 `VideoStream`, or decoded grey `Image`s); `.../features` the
   tracked features drawn on it.
 - `plots/...`   time series; `logs/...` text events (state changes, link errors).
+With several drones in one recording each drone's tree sits under `<drone_id>/` (`drone_prefix`), one tab each.
 """
 
 from __future__ import annotations
@@ -71,31 +72,49 @@ LOG_CONTROL: Final = "logs/control"
 LOG_VISION: Final = "logs/vision"
 
 
+def drone_prefix(drone_id: str) -> str:
+    """The entity-path root of one drone in a several-drone recording (`dronestab view --drone-id d2 --drone-id d3`
+    or `--all`): every path above under `<drone_id>/` (`d2/world/truth/body`). A one-drone recording has none."""
+    return drone_id
+
+
+def _drone_layout(prefix: str, name: str | None = None) -> rrb.Horizontal:
+    """One drone's views; `prefix` "" for the paths as they are, else the drone's root."""
+
+    def at(path: str) -> str:
+        return f"/{prefix}/{path}" if prefix else path
+
+    return rrb.Horizontal(
+        rrb.Vertical(
+            rrb.Spatial2DView(origin=at(FRONT_CAMERA), name="front camera"),
+            rrb.Spatial3DView(origin=at(WORLD), name="world (z up)"),
+            row_shares=[1, 1],
+        ),
+        rrb.Vertical(
+            rrb.TimeSeriesView(origin=at("plots/error"), name="position error vs truth [m]"),
+            rrb.TimeSeriesView(origin=at("plots/altitude"), name="altitude [m]"),
+            rrb.TimeSeriesView(origin=at(NAVDATA_ATTITUDE), name="attitude [deg]"),
+            rrb.TimeSeriesView(origin=at("plots/command"), name="commands"),
+            rrb.Tabs(
+                rrb.TimeSeriesView(origin=at(NAVDATA_BATTERY), name="battery [%]"),
+                rrb.TimeSeriesView(origin=at(LINK_RATES), name="link rates"),
+                rrb.TimeSeriesView(origin=at("plots/fusion"), name="fusion"),
+                rrb.TimeSeriesView(origin=at("plots/vision"), name="vision"),
+                rrb.TimeSeriesView(origin=at("plots/control"), name="control"),
+                rrb.TextLogView(origin=at("logs"), name="events"),
+            ),
+        ),
+        column_shares=[3, 2],
+        name=name,
+    )
+
+
 def default_blueprint() -> rrb.Blueprint:
     """Camera and 3D world on the left, the time series on the right (secondary ones in tabs)."""
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Vertical(
-                rrb.Spatial2DView(origin=FRONT_CAMERA, name="front camera"),
-                rrb.Spatial3DView(origin=WORLD, name="world (z up)"),
-                row_shares=[1, 1],
-            ),
-            rrb.Vertical(
-                rrb.TimeSeriesView(origin="plots/error", name="position error vs truth [m]"),
-                rrb.TimeSeriesView(origin="plots/altitude", name="altitude [m]"),
-                rrb.TimeSeriesView(origin=NAVDATA_ATTITUDE, name="attitude [deg]"),
-                rrb.TimeSeriesView(origin="plots/command", name="commands"),
-                rrb.Tabs(
-                    rrb.TimeSeriesView(origin=NAVDATA_BATTERY, name="battery [%]"),
-                    rrb.TimeSeriesView(origin=LINK_RATES, name="link rates"),
-                    rrb.TimeSeriesView(origin="plots/fusion", name="fusion"),
-                    rrb.TimeSeriesView(origin="plots/vision", name="vision"),
-                    rrb.TimeSeriesView(origin="plots/control", name="control"),
-                    rrb.TextLogView(origin="logs", name="events"),
-                ),
-            ),
-            column_shares=[3, 2],
-        ),
-        rrb.TimePanel(timeline=SAMPLE_TIMELINE),
-        collapse_panels=True,
-    )
+    return rrb.Blueprint(_drone_layout(""), rrb.TimePanel(timeline=SAMPLE_TIMELINE), collapse_panels=True)
+
+
+def drones_blueprint(drone_ids: list[str]) -> rrb.Blueprint:
+    """Several drones: one tab per drone, each the one-drone layout under `drone_prefix(id)`."""
+    tabs = [_drone_layout(drone_prefix(d), name=d) for d in drone_ids]
+    return rrb.Blueprint(rrb.Tabs(*tabs), rrb.TimePanel(timeline=SAMPLE_TIMELINE), collapse_panels=True)

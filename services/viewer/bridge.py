@@ -49,11 +49,12 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Final, Literal
+from typing import Any, Final, Literal
 
 import numpy as np
 import numpy.typing as npt
 import rerun as rr
+import rerun.blueprint as rrb
 
 from dronestab.bus import Bus
 from schemas import topics
@@ -452,9 +453,12 @@ def _is_idr(frame: VideoFrame) -> bool:
 class Bridge:
     """Bus → rerun. `subscribe()` once, then `run()` (or `step()`) on the one logging thread."""
 
-    def __init__(self, bus: Bus, rec: rr.RecordingStream, cfg: ViewerConfig | None = None) -> None:
+    def __init__(
+        self, bus: Bus, rec: rr.RecordingStream, cfg: ViewerConfig | None = None, *, entity_root: str = ""
+    ) -> None:
         self.bus = bus
         self.rec = rec
+        self._root = f"{entity_root.strip('/')}/" if entity_root.strip("/") else ""  # "d2/": several drones, one rec
         self.cfg = cfg or ViewerConfig()
         self.inbox = Inbox(self.cfg.inbox_messages, self.cfg.inbox_video_units)
         self.stats = BridgeStats()
@@ -495,12 +499,12 @@ class Bridge:
         return deliver
 
     def _log_static(self) -> None:
-        rec = self.rec
-        rec.log(bp.WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-        rec.log(bp.FUSION_BODY, rr.TransformAxes3D(BODY_AXIS_LENGTH_M), static=True)
-        rec.log(bp.TRUTH_BODY, rr.TransformAxes3D(BODY_AXIS_LENGTH_M), static=True)
-        rec.log(bp.FUSION_PREDICTED, rr.TransformAxes3D(PREDICTED_AXIS_LENGTH_M), static=True)
-        rec.log(
+        log = self._log
+        log(bp.WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        log(bp.FUSION_BODY, rr.TransformAxes3D(BODY_AXIS_LENGTH_M), static=True)
+        log(bp.TRUTH_BODY, rr.TransformAxes3D(BODY_AXIS_LENGTH_M), static=True)
+        log(bp.FUSION_PREDICTED, rr.TransformAxes3D(PREDICTED_AXIS_LENGTH_M), static=True)
+        log(
             bp.VISION_CAMERA,
             rr.Pinhole(
                 focal_length=self.cfg.camera_focal_px,
@@ -530,7 +534,7 @@ class Bridge:
             bp.MAP_SIZE: ("points", "keyframes"),
         }
         for path, names in series.items():
-            rec.log(path, rr.SeriesLines(names=list(names)), static=True)
+            log(path, rr.SeriesLines(names=list(names)), static=True)
 
     # --- the logging loop ---------------------------------------------------------------------------------------
     def run(self, stop: threading.Event, duration_s: float | None = None) -> BridgeStats:
@@ -576,6 +580,10 @@ class Bridge:
         self._set_time(t_ns)
         return t_ns
 
+    def _log(self, path: str, *args: Any, **kwargs: Any) -> None:
+        """rec.log under this bridge's entity root (`entity_root`, "" for a one-drone recording)."""
+        self.rec.log(self._root + path, *args, **kwargs)
+
     def _set_time(self, t_ns: int) -> None:
         self.rec.set_time(bp.SAMPLE_TIMELINE, timestamp=np.datetime64(t_ns, "ns"))
 
@@ -584,18 +592,18 @@ class Bridge:
         if self._last_text.get(key) == text:
             return
         self._last_text[key] = text
-        self.rec.log(path, rr.TextLog(text, level=level))
+        self._log(path, rr.TextLog(text, level=level))
 
     def _series(self, path: str, t_ns: int, values: float | Sequence[float] | npt.NDArray[np.float64]) -> None:
         """One row of a time series at the current time cursor, at most `series_rate_hz` per entity."""
         if self._series_gate.due(path, t_ns):
-            self.rec.log(path, rr.Scalars(values))
+            self._log(path, rr.Scalars(values))
 
     def _transform(self, path: str, t_ns: int, translation: Sequence[float], quat_xyzw: Sequence[float]) -> bool:
         """A pose at the current time cursor, at most `pose_rate_hz` per entity; True if it was logged."""
         if not self._pose_gate.due(path, t_ns):
             return False
-        self.rec.log(path, rr.Transform3D(translation=translation, quaternion=rr.Quaternion(xyzw=quat_xyzw)))
+        self._log(path, rr.Transform3D(translation=translation, quaternion=rr.Quaternion(xyzw=quat_xyzw)))
         return True
 
     # --- handlers (logging thread) ------------------------------------------------------------------------------
@@ -648,20 +656,20 @@ class Bridge:
         if ok is not None:
             colors = np.where(ok[:, None], colors, np.array([[150, 150, 150]], np.uint8)).astype(np.uint8)
             radii = np.where(ok, 2.5, 1.2)
-        self.rec.log(bp.features_entity(camera), rr.Points2D(uv_px, radii=radii, colors=colors))
+        self._log(bp.features_entity(camera), rr.Points2D(uv_px, radii=radii, colors=colors))
 
     def _on_map(self, m: MapUpdate) -> None:
         t = self._at(m)
         pts = np.asarray(m.points, dtype=np.float64).reshape(-1, 3)
-        self.rec.log(bp.MAP_POINTS, rr.Points3D(pts, radii=0.01, colors=[200, 200, 200]))
+        self._log(bp.MAP_POINTS, rr.Points3D(pts, radii=0.01, colors=[200, 200, 200]))
         poses = np.asarray(m.keyframe_poses, dtype=np.float64).reshape(-1, 7)
         if len(poses):
             strips = frustum_strips(
                 poses, FRONT_CAMERA_WIDTH_PX, FRONT_CAMERA_HEIGHT_PX, self.cfg.camera_focal_px, self.cfg.frustum_depth_m
             )
-            self.rec.log(bp.MAP_KEYFRAMES, rr.LineStrips3D(strips, radii=0.003, colors=[255, 170, 0]))
+            self._log(bp.MAP_KEYFRAMES, rr.LineStrips3D(strips, radii=0.003, colors=[255, 170, 0]))
         else:
-            self.rec.log(bp.MAP_KEYFRAMES, rr.Clear(recursive=False))
+            self._log(bp.MAP_KEYFRAMES, rr.Clear(recursive=False))
         self._series(bp.MAP_SIZE, t, [float(len(pts)), float(len(poses))])
         self._text(bp.LOG_VISION, "map_reset", f"map reset counter {m.reset_counter}")
 
@@ -672,7 +680,7 @@ class Bridge:
         cov = np.asarray(m.covariance, dtype=np.float64).reshape(STATE_DIM, STATE_DIM)[:3, :3]
         if self._transform(bp.FUSION_BODY, t, pos.tolist(), quat_xyzw_from_rpy(s.roll, s.pitch, s.yaw).tolist()):
             half, quat = covariance_ellipsoid(cov, self.cfg.ellipsoid_sigmas)
-            self.rec.log(
+            self._log(
                 bp.FUSION_COVARIANCE,
                 rr.Ellipsoids3D(centers=[pos], half_sizes=[half], quaternions=[quat], colors=[80, 160, 255, 90]),
             )
@@ -727,7 +735,7 @@ class Bridge:
         ):
             if traj.due(wall):
                 self._set_time(traj.t_last_ns)
-                self.rec.log(path, rr.LineStrips3D([traj.points()], radii=0.004, colors=[color]))
+                self._log(path, rr.LineStrips3D([traj.points()], radii=0.004, colors=[color]))
 
     # --- video --------------------------------------------------------------------------------------------------
     def _on_video_batch(self, units: list[VideoFrame], gap: bool) -> None:
@@ -753,7 +761,7 @@ class Bridge:
             self._set_time(t_ns)
             img = rr.Image(image)
             entity = bp.camera_entity(camera)
-            self.rec.log(entity, img.compress(self.cfg.jpeg_quality) if self.cfg.video == "jpeg" else img)
+            self._log(entity, img.compress(self.cfg.jpeg_quality) if self.cfg.video == "jpeg" else img)
             self.stats.video_logged += 1
 
     def _log_stream_sample(self, cam: _CameraState, u: VideoFrame) -> None:
@@ -765,10 +773,10 @@ class Bridge:
                 return
             cam.synced = True
         if not cam.static_logged:
-            self.rec.log(entity, rr.VideoStream(codec=rr.VideoCodec.H264), static=True)
+            self._log(entity, rr.VideoStream(codec=rr.VideoCodec.H264), static=True)
             cam.static_logged = True
         self._at(u)
-        self.rec.log(entity, rr.VideoStream.from_fields(sample=u.data, is_keyframe=idr))
+        self._log(entity, rr.VideoStream.from_fields(sample=u.data, is_keyframe=idr))
         self.stats.video_logged += 1
 
 
@@ -822,9 +830,11 @@ class Sinks:
         return f"rerun+http://{LOOPBACK}:{self.serve_port}/proxy"
 
 
-def open_recording(drone_id: str, sinks: Sinks) -> tuple[rr.RecordingStream, list[str]]:
-    """A recording stream with the requested sinks and the default blueprint; returns it and lines to show the
-    operator (where to connect)."""
+def open_recording(
+    drone_id: str, sinks: Sinks, blueprint: rrb.Blueprint | None = None
+) -> tuple[rr.RecordingStream, list[str]]:
+    """A recording stream with the requested sinks and the default blueprint (or `blueprint`); returns it and lines
+    to show the operator (where to connect). `drone_id` names the recording (`d2+d3` for several)."""
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=f"{drone_id}-{now_ns()}")
     out: list[rr.FileSink | rr.GrpcServerSink | rr.GrpcSink] = []
     lines: list[str] = []
@@ -841,7 +851,7 @@ def open_recording(drone_id: str, sinks: Sinks) -> tuple[rr.RecordingStream, lis
         rr.spawn(port=port, connect=False, executable_path=_rerun_executable(), hide_welcome_screen=True)
         out.append(rr.GrpcSink(f"rerun+http://{LOOPBACK}:{port}/proxy"))
         lines.append(f"spawned a viewer on port {port}")
-    rec.set_sinks(*out, default_blueprint=bp.default_blueprint())
+    rec.set_sinks(*out, default_blueprint=blueprint or bp.default_blueprint())
     rec.send_recording_name(f"dronestab {drone_id}")
     return rec, lines
 
@@ -856,7 +866,22 @@ def run_viewer(
     say: Callable[[str], None] = print,
 ) -> int:
     """`dronestab view`: bridge one drone's bus to rerun until stopped or `duration_s`; print a summary."""
-    rec, lines = open_recording(bus.drone_id, sinks)
+    rec, web = start_sinks(bus.drone_id, sinks, say)
+    bridge = Bridge(bus, rec, cfg)
+    bridge.subscribe()
+    try:
+        st = bridge.run(stop or threading.Event(), duration_s)
+    finally:
+        close_sinks(rec, web)
+    say(f"viewer: {summary_line(bridge, st)}")
+    return 0
+
+
+def start_sinks(
+    name: str, sinks: Sinks, say: Callable[[str], None], blueprint: rrb.Blueprint | None = None
+) -> tuple[rr.RecordingStream, WebViewer | None]:
+    """The recording with its sinks (and the web viewer with `--web`); says where to connect."""
+    rec, lines = open_recording(name, sinks, blueprint)
     web: WebViewer | None = None
     if sinks.web:
         try:
@@ -867,20 +892,22 @@ def run_viewer(
         lines.append(f"web viewer on {LOOPBACK} only: open {web.url}")
     for line in lines:
         say(f"viewer: {line}")
-    bridge = Bridge(bus, rec, cfg)
-    bridge.subscribe()
-    try:
-        st = bridge.run(stop or threading.Event(), duration_s)
-    finally:
-        rec.flush(timeout_sec=10.0)
-        rec.disconnect()
-        if web is not None:
-            web.stop()
+    return rec, web
+
+
+def close_sinks(rec: rr.RecordingStream, web: WebViewer | None) -> None:
+    rec.flush(timeout_sec=10.0)
+    rec.disconnect()
+    if web is not None:
+        web.stop()
+
+
+def summary_line(bridge: Bridge, st: BridgeStats) -> str:
+    """What one bridge did, on one line (`CPU` is the whole process's)."""
     counts = ", ".join(f"{t} {n}" for t, n in sorted(st.messages.items())) or "none"
-    say(
-        f"viewer: {st.wall_s:.1f} s; messages: {counts}; video units {st.video_units} "
+    return (
+        f"{st.wall_s:.1f} s; messages: {counts}; video units {st.video_units} "
         f"(logged {st.video_logged}, skipped {st.video_skipped}); dropped {bridge.inbox.dropped_messages} messages, "
         f"{bridge.inbox.dropped_video} video units; handler errors {st.handler_errors}; "
         f"CPU {100 * st.cpu_share:.1f} % of one core"
     )
-    return 0

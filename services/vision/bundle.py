@@ -31,6 +31,10 @@ Gauge. A monocular map has 7 gauge freedoms (pose 6 + scale 1):
   keyframe 1's distance from keyframe 0: the known initialisation baseline, so the map stays metric. A range (not a
   prior on one coordinate of the translation) because it does not care in which direction the drone moved and
   leaves the direction free for the optimiser.
+- With keyframe culling (mapper.py `cull_keyframes`) the first keyframe is never removed (it is `fixed`: the pose
+  gauge stays where the map's origin is), but keyframe 1 may be. The scale gauge then moves to the lowest-id
+  adjustable keyframe left, at the distance from keyframe 0 the map gives it at that moment: the map keeps the scale
+  it had (every solve holds the current distance), it is not re-derived from the images.
 
 After the solve, `cull_outliers` drops observations reprojecting worse than `cull_sigmas` level sigmas and marks
 points bad that lie behind a camera observing them, lost their source observation, or kept fewer than

@@ -80,6 +80,10 @@ class TrackerConfig:
     # since the newest keyframe (PTAM: 20 frames at 30 Hz)
     keyframe_min_interval_s: float = tunable(0.6, "s", 0.0, 60.0)
     keyframe_max_corners: tuple[int, ...] = (1000, 500, 250, 120, 60, 30)  # [corners] per level (make_keyframe)
+    # --- map statistics -----------------------------------------------------------------------------------------------
+    # [s] the per-point found/attempted counts since the last report go to the mapper (`vision/stats`) this often;
+    # it culls the points the tracker keeps failing to find (MapperConfig.cull_min_attempts / cull_min_found_ratio)
+    stats_period_s: float = tunable(1.0, "s", 0.1, 60.0)
     # --- relocalisation ---------------------------------------------------------------------------------------------
     # lost this many frames in a row: try the relocaliser
     relocalise_after_lost_frames: int = tunable(1, "frames", 1, 1000)

@@ -13,6 +13,11 @@ paper's map initialisation as a small state machine driven by `ops/keyframe`:
   answer (`MapUpdate.event` "init" or "init_failed" with the reason); a failed initialisation starts over;
 - with a map, every frame is tracked; a keyframe candidate goes to the mapper when the tracker wants one and the
   previous candidate has arrived in the map (one in flight), and on request.
+- the points each tracked frame (not a lost one: it searched from a wrong pose) searched and found are counted;
+  `point_stats()` hands the counts gathered since its previous call to the mapper (`vision/stats`; the service calls
+  it every `TrackerConfig.stats_period_s`), which culls the points the tracker keeps failing to find. A map update
+  drops the stored images of keyframes the mapper no longer has (culled, or never added), so the tracker's memory
+  stays bounded with the map's.
 
 Thread-safety: none here; the service calls it from one worker thread (and the ops handler under its lock).
 """
@@ -33,6 +38,7 @@ from schemas.fusion_state import FusionState
 from schemas.keyframe import KeyframeCandidate
 from schemas.map_update import MapUpdate
 from schemas.navdata import Navdata
+from schemas.point_stats import PointStats
 from schemas.vision_pose import VisionPose
 from services.vision.camera import R_BODY_CAM_ARDRONE2
 from services.vision.config import TrackerConfig
@@ -126,6 +132,11 @@ class TrackerCore:
         self._next_kf_id = 0
         self._in_flight: tuple[int, float] | None = None  # (candidate id, monotonic time sent)
         self._last_pose: TrackResult | None = None
+        # Point statistics since the last report: searched / found ids per tracked frame, and on which map.
+        self._stat_attempted: list[npt.NDArray[np.int64]] = []
+        self._stat_found: list[npt.NDArray[np.int64]] = []
+        self._stat_reset = 0
+        self._stat_since_ns: int | None = None
 
     # --- inputs ---------------------------------------------------------------------------------------------------
     def on_navdata(self, nav: Navdata) -> None:
@@ -145,6 +156,12 @@ class TrackerCore:
             self._drop_init_keyframes()
             return
         self.stats.dropped_points += apply_update(self.map, update, self.store)
+        if update.keyframe_ids:
+            # Candidates reach the mapper in id order: one older than its newest keyframe that is not in the map
+            # never will be (culled, or rejected). Newer ones may still be in flight.
+            newest = max(update.keyframe_ids)
+            for kid in [k for k in self.store if k < newest and k not in self.map.keyframes]:
+                del self.store[kid]
         if self._in_flight is not None and self._in_flight[0] in self.map.keyframes:
             self._in_flight = None
         if update.event == "init" and self.state == "waiting_init":
@@ -190,6 +207,8 @@ class TrackerCore:
         res = self.tracker.track(image, t_sample_ns, frame_number, prior_T_world_cam=prior)
         if prior is not None:
             self.stats.fusion_priors += 1
+        if res.quality != "lost":  # a lost frame searched from a wrong pose: its misses say nothing of the points
+            self._count(res, t_sample_ns)
         for k, v in res.timings.items():
             self.stats.stage_ms.setdefault(k, []).append(v)
         if res.quality == "lost":
@@ -210,6 +229,35 @@ class TrackerCore:
                 self.stats.keyframes_disagreeing += 1
         self._last_pose = res
         return self._pose(res, t_sample_ns, frame_number), candidate
+
+    def _count(self, res: TrackResult, t_sample_ns: int) -> None:
+        if self._stat_reset != self.map.reset_counter:  # counts of an older map are worthless
+            self._stat_attempted.clear()
+            self._stat_found.clear()
+            self._stat_reset = self.map.reset_counter
+        if self._stat_since_ns is None:
+            self._stat_since_ns = t_sample_ns
+        self._stat_attempted.append(res.attempted_ids)
+        self._stat_found.append(res.found.ids)
+
+    def point_stats(self, t_ns: int) -> PointStats | None:
+        """The per-point found/attempted counts of the frames tracked since the previous call (None: none tracked
+        on this map); the counts start again from zero."""
+        att, fnd = self._stat_attempted, self._stat_found
+        since = self._stat_since_ns
+        self._stat_attempted, self._stat_found, self._stat_since_ns = [], [], None
+        if not att or self._stat_reset != self.map.reset_counter:
+            return None
+        ids, n_att = np.unique(np.concatenate(att), return_counts=True)
+        f_ids, n_f = np.unique(np.concatenate(fnd), return_counts=True)
+        n_found = np.zeros(len(ids), np.int64)
+        pos = np.searchsorted(ids, f_ids)
+        ok = (pos < len(ids)) & (ids[np.minimum(pos, len(ids) - 1)] == f_ids)  # found implies attempted
+        n_found[pos[ok]] = n_f[ok]
+        period = max(0.0, (t_ns - since) * 1e-9) if since is not None else 0.0
+        return PointStats(t_sample_ns=t_ns, reset_counter=self.map.reset_counter, map_version=self.map.version,
+                          period_s=period, frames=len(att), point_ids=ids.tolist(),
+                          found=np.minimum(n_found, n_att).tolist(), attempted=n_att.tolist())  # fmt: skip
 
     def fusion_prior(self, t_sample_ns: int) -> FloatArray | None:
         """T_world_cam (the map's "world") at the frame's sample time from the fusion state in this map

@@ -2,13 +2,16 @@
 
 - `triangulate`: linear (DLT) triangulation of rays given as undistorted normalised coordinates in two posed cameras,
   with `parallax_deg` (the angle between the two viewing rays at the point).
-- `epipolar_search`: PTAM's AddPointEpipolar. A FAST corner of a new keyframe at pyramid level L defines a ray; its
-  points between a minimum and maximum depth project into another keyframe along the epipolar curve (a curve, not a
-  line, through a distorting lens: it is sampled densely, uniformly in inverse depth). The target's level-L FAST
-  corners within `epipolar_line_px` of that curve are compared by zero-mean SSD of 8x8 patches; the best is accepted
-  below an absolute bound and only if clearly better than the best candidate elsewhere on the curve (ambiguity test,
-  e.g. repeated texture), refined to sub-pixel accuracy (Lucas-Kanade on the zero-mean patch), triangulated and
-  checked (cheirality, parallax, reprojection in both views).
+- `epipolar_search`: PTAM's AddPointEpipolar, one corner (the reference of the batched version). A FAST corner of a
+  new keyframe at pyramid level L defines a ray; its points between a minimum and maximum depth project into another
+  keyframe along the epipolar curve (a curve, not a line, through a distorting lens: it is sampled densely, uniformly
+  in inverse depth). The target's level-L FAST corners within `epipolar_line_px` of that curve are compared by
+  zero-mean SSD of 8x8 patches; the best is accepted below an absolute bound and only if clearly better than the best
+  candidate elsewhere on the curve (ambiguity test, e.g. repeated texture), refined to sub-pixel accuracy
+  (Lucas-Kanade on the zero-mean patch), triangulated and checked (cheirality, parallax, reprojection in both views).
+- `epipolar_search_batch`: the same search for all the corners of one level at once, each stage vectorised (what the
+  mapper runs: ~10x faster on college-room keyframes, the same matches to < 0.01 px; tests/unit/test_vision_mapper.py
+  checks the two agree, `dronestab bench vision` times both on its frames).
 - Re-finding existing map points (warped patches) is `services.vision.patch.find_points`, shared with the tracker.
 
 Conventions: pixel-centre coordinates (camera.py); level-0 pixels unless a name says `_level`; patches are 8x8 samples
@@ -266,3 +269,269 @@ def epipolar_search(
     if not depth_min * 0.5 <= depth_s <= depth_max * 2.0:
         return None
     return EpipolarMatch(uv0, uv_t, level, score, second, p[0], par)
+
+
+# --- batched epipolar search ----------------------------------------------------------------------------------------
+
+COARSE_STEP = 16  # [samples] the curve subsampling of the first, coarse corner-to-curve distance test
+COARSE_MARGIN_PX = 3.0  # [level px] its extra tolerance: > the sagitta of 16 samples of any curve the lens makes
+PAIR_CHUNK = 4096  # corner-curve pairs per exact distance block (bounds the (pairs, samples, 2) temporaries)
+
+
+def sample_patches(image: Image | FloatArray, centres: npt.ArrayLike, size: int = PATCH) -> FloatArray:
+    """(N, size, size) patches centred on N level positions, bilinear with replicated borders: what `get_patch`
+    (cv2.getRectSubPix) returns for each centre, for all of them at once (float64; pass a float64 image to sample
+    one image many times without converting it each time)."""
+    c = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
+    h, w = image.shape
+    off = np.arange(size, dtype=np.float64) - (size - 1) / 2.0
+    x = np.broadcast_to(c[:, 0, None, None] + off[None, None, :], (len(c), size, size))
+    y = np.broadcast_to(c[:, 1, None, None] + off[None, :, None], (len(c), size, size))
+    x0 = np.floor(x)
+    y0 = np.floor(y)
+    fx = x - x0
+    fy = y - y0
+    xa = np.clip(x0, 0, w - 1).astype(np.intp)
+    xb = np.clip(x0 + 1, 0, w - 1).astype(np.intp)
+    ya = np.clip(y0, 0, h - 1).astype(np.intp)
+    yb = np.clip(y0 + 1, 0, h - 1).astype(np.intp)
+    img = image if image.dtype == np.float64 else image.astype(np.float64)
+    top = (1.0 - fx) * img[ya, xa] + fx * img[ya, xb]
+    bottom = (1.0 - fx) * img[yb, xa] + fx * img[yb, xb]
+    out: FloatArray = (1.0 - fy) * top + fy * bottom
+    return out
+
+
+def patches_inside(
+    image: Image | FloatArray, uv_level: npt.ArrayLike, margin: float = PATCH / 2 + 2
+) -> npt.NDArray[np.bool_]:
+    """`patch_inside` for (N, 2) level positions."""
+    uv = np.asarray(uv_level, dtype=np.float64).reshape(-1, 2)
+    h, w = image.shape
+    out: npt.NDArray[np.bool_] = (
+        (margin <= uv[:, 0]) & (uv[:, 0] < w - 1 - margin) & (margin <= uv[:, 1]) & (uv[:, 1] < h - 1 - margin)
+    )
+    return out
+
+
+def _zero_mean(p: FloatArray) -> FloatArray:
+    out: FloatArray = p - p.mean(axis=(1, 2), keepdims=True)
+    return out
+
+
+def refine_subpixel_batch(
+    templates: npt.ArrayLike,
+    image: Image | FloatArray,
+    uv_level: npt.ArrayLike,
+    iterations: int = 10,
+    max_shift: float = 2.0,
+) -> tuple[FloatArray, FloatArray, npt.NDArray[np.bool_]]:
+    """`refine_subpixel` for N templates (N, n, n) from N start positions at once: (refined positions (N, 2),
+    ZMSSD there (N,), converged (N,)); each row iterates exactly as the single version does."""
+    t = _zero_mean(np.asarray(templates, dtype=np.float64))
+    start = np.asarray(uv_level, dtype=np.float64).reshape(-1, 2)
+    n_rows, n = len(start), t.shape[1]
+    uv = start.copy()
+    ok = np.ones(n_rows, dtype=bool)
+    active = np.ones(n_rows, dtype=bool)
+    for _ in range(iterations):
+        idx = np.flatnonzero(active)
+        if len(idx) == 0:
+            break
+        inside = patches_inside(image, uv[idx])
+        ok[idx[~inside]] = False
+        active[idx[~inside]] = False
+        idx = idx[inside]
+        if len(idx) == 0:
+            break
+        big = sample_patches(image, uv[idx], n + 2)
+        patch = big[:, 1:-1, 1:-1]
+        gx = 0.5 * (big[:, 1:-1, 2:] - big[:, 1:-1, :-2])
+        gy = 0.5 * (big[:, 2:, 1:-1] - big[:, :-2, 1:-1])
+        r = t[idx] - _zero_mean(patch)
+        a = np.sum(gx * gx, axis=(1, 2))
+        b = np.sum(gx * gy, axis=(1, 2))
+        c = np.sum(gy * gy, axis=(1, 2))
+        bx = np.sum(gx * r, axis=(1, 2))
+        by = np.sum(gy * r, axis=(1, 2))
+        det = a * c - b * b
+        flat = det < 1e-6
+        ok[idx[flat]] = False
+        active[idx[flat]] = False
+        keep = ~flat
+        idx, a, b, c, bx, by, det = idx[keep], a[keep], b[keep], c[keep], bx[keep], by[keep], det[keep]
+        d = np.stack([(c * bx - b * by) / det, (a * by - b * bx) / det], axis=1)
+        uv[idx] += d
+        far = np.linalg.norm(uv[idx] - start[idx], axis=1) > max_shift
+        ok[idx[far]] = False
+        active[idx[far]] = False
+        active[idx[np.linalg.norm(d, axis=1) < 0.01]] = False
+    ok &= patches_inside(image, uv)
+    score = np.full(n_rows, np.inf)
+    if ok.any():
+        diff = _zero_mean(sample_patches(image, uv[ok], n)) - t[ok]
+        score[ok] = np.sum(diff * diff, axis=(1, 2))
+    return uv, score, ok
+
+
+def epipolar_curves(
+    source: Keyframe, uv0: npt.ArrayLike, target: Keyframe, depth_min: float, depth_max: float, level: int
+) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
+    """`epipolar_curve` for C level-0 pixels at once: (C, S, 2) curves padded to a common S samples and whether each
+    has >= 2 valid samples. Rows outside the lens model are replaced by the previous valid one (the first valid for
+    leading ones), and short curves repeat their last sample, so each padded row is the same polyline as the single
+    version's."""
+    uv = np.asarray(uv0, dtype=np.float64).reshape(-1, 2)
+    n_c = len(uv)
+    xy = source.camera.unproject(uv)
+    rays = np.c_[xy, np.ones(n_c)]
+    T_t_s = target.T_cam_world @ source.T_world_cam
+
+    def project(w: FloatArray) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
+        p_src = rays[:, None, :] / w[:, :, None]
+        uv_t, valid = target.camera.project_valid(transform(T_t_s, p_src.reshape(-1, 3)))
+        k = w.shape[1]
+        return zero_to_level(uv_t, level).reshape(n_c, k, 2), valid.reshape(n_c, k)
+
+    w_ends = np.tile([1.0 / depth_min, 1.0 / depth_max], (n_c, 1))
+    ends, _ = project(w_ends)
+    length = np.linalg.norm(ends[:, 0] - ends[:, 1], axis=1)
+    length = np.where(np.all(np.isfinite(ends), axis=(1, 2)), length, 200.0)
+    n = np.clip(np.ceil(length) + 1, 8, 600).astype(np.int64)
+    s = int(n.max()) if n_c else 8
+    j = np.arange(s)
+    frac = np.minimum(j[None, :], (n - 1)[:, None]) / (n - 1)[:, None]
+    w = 1.0 / depth_min + (1.0 / depth_max - 1.0 / depth_min) * frac
+    curves, valid = project(w)
+    valid &= np.all(np.isfinite(curves), axis=2)
+    valid &= np.all(np.isfinite(xy), axis=1)[:, None]
+    last = np.where(valid, j[None, :], -1)
+    last = np.maximum.accumulate(last, axis=1)
+    first = np.argmax(valid, axis=1)
+    fill = np.where(last < 0, first[:, None], last)
+    out: FloatArray = np.take_along_axis(curves, fill[:, :, None], axis=1)
+    has = valid.sum(axis=1) >= 2
+    out[~has] = 0.0
+    return out, has
+
+
+def _pair_distances(pts: FloatArray, curves: FloatArray, rows: npt.NDArray[np.intp]) -> FloatArray:
+    """Distance of each point (P, 2) to the polyline curves[rows[p]] (exact, as `_segment_distance`)."""
+    out = np.empty(len(pts))
+    for a in range(0, len(pts), PAIR_CHUNK):
+        poly = curves[rows[a : a + PAIR_CHUNK]]  # (P, S, 2)
+        p = pts[a : a + PAIR_CHUNK, None, :]
+        seg = poly[:, 1:] - poly[:, :-1]
+        ap = p - poly[:, :-1]
+        den = np.maximum(np.sum(seg * seg, axis=2), 1e-12)
+        t = np.clip(np.sum(ap * seg, axis=2) / den, 0.0, 1.0)
+        d = ap - t[:, :, None] * seg
+        out[a : a + PAIR_CHUNK] = np.sqrt(np.min(np.sum(d * d, axis=2), axis=1))
+    return out
+
+
+def epipolar_search_batch(
+    source: Keyframe,
+    level: int,
+    uv_levels: npt.ArrayLike,
+    target: Keyframe,
+    depth_min: float,
+    depth_max: float,
+    *,
+    line_px: float = 1.5,
+    max_zmssd: float = 64 * 15.0**2,
+    ambiguity_ratio: float = 0.7,
+    ambiguity_exclusion_px: float = 3.0,
+    min_parallax_deg: float = 0.5,
+    max_reprojection_px: float = 2.0,
+    subpixel_iterations: int = 10,
+) -> list[EpipolarMatch | None]:
+    """`epipolar_search` for C corners of one source level at once (the mapper's new points): the same tests in the
+    same order, each stage vectorised over the corners still in the running (curves, corner-to-curve distances — a
+    coarse test on every `COARSE_STEP`-th sample first, then the exact one —, ZMSSD of every corner pair, the
+    ambiguity test, sub-pixel refinement, triangulation and checks). One result per corner, in order."""
+    src_img = source.pyramid[level].astype(np.float64)
+    tgt_img = target.pyramid[level].astype(np.float64)
+    c = np.asarray(uv_levels, dtype=np.float64).reshape(-1, 2)
+    results: list[EpipolarMatch | None] = [None] * len(c)
+    corners = target.corners[level].uv if level < len(target.corners) else np.zeros((0, 2))
+    live = np.flatnonzero(patches_inside(src_img, c))
+    if len(live) == 0 or len(corners) == 0:
+        return results
+    uv0 = level_to_zero(c[live], level)
+    curves, has = epipolar_curves(source, uv0, target, depth_min, depth_max, level)
+    live, uv0, curves = live[has], uv0[has], curves[has]
+    if len(live) == 0:
+        return results
+    # Corner-curve pairs: inside the curve's box, then near its coarse polyline, then near the exact one.
+    lo = curves.min(axis=1) - line_px
+    hi = curves.max(axis=1) + line_px
+    in_x = (corners[None, :, 0] >= lo[:, 0, None]) & (corners[None, :, 0] <= hi[:, 0, None])
+    in_y = (corners[None, :, 1] >= lo[:, 1, None]) & (corners[None, :, 1] <= hi[:, 1, None])
+    ci, tj = np.nonzero(in_x & in_y)
+    if len(ci) == 0:
+        return results
+    coarse_idx = np.unique(np.r_[np.arange(0, curves.shape[1], COARSE_STEP), curves.shape[1] - 1])
+    near = _pair_distances(corners[tj], curves[:, coarse_idx], ci) <= line_px + COARSE_MARGIN_PX
+    ci, tj = ci[near], tj[near]
+    near = _pair_distances(corners[tj], curves, ci) <= line_px
+    ci, tj = ci[near], tj[near]
+    if len(ci) == 0:
+        return results
+    # ZMSSD of every pair; the best per corner, and the best elsewhere on its curve.
+    used = np.unique(tj)
+    t_inside = np.zeros(len(corners), dtype=bool)
+    t_inside[used] = patches_inside(tgt_img, corners[used])
+    t_patch = np.zeros((len(corners), PATCH * PATCH))
+    t_patch[used] = _zero_mean(sample_patches(tgt_img, corners[used])).reshape(len(used), -1)
+    templates = sample_patches(src_img, c[live])
+    s_patch = _zero_mean(templates).reshape(len(live), -1)
+    diff = s_patch[ci] - t_patch[tj]
+    scores = np.where(t_inside[tj], np.sum(diff * diff, axis=1), np.inf)
+    order = np.lexsort((tj, scores, ci))
+    ci, tj, scores = ci[order], tj[order], scores[order]
+    heads = np.r_[0, np.flatnonzero(np.diff(ci)) + 1]
+    best_rows = ci[heads]  # rows of `live` with any candidate
+    best_tj = np.full(len(live), -1)
+    best_tj[best_rows] = tj[heads]
+    best_score = np.full(len(live), np.inf)
+    best_score[best_rows] = scores[heads]
+    far = np.linalg.norm(corners[tj] - corners[best_tj[ci]], axis=1) > ambiguity_exclusion_px
+    second = np.full(len(live), np.inf)
+    np.minimum.at(second, ci[far], scores[far])
+    accept = (best_tj >= 0) & (best_score <= max_zmssd)
+    accept &= ~((second < np.inf) & (best_score > ambiguity_ratio * second))
+    rows = np.flatnonzero(accept)
+    if len(rows) == 0:
+        return results
+    # Sub-pixel refinement, triangulation and the geometric checks.
+    uv_t_level, score, ok = refine_subpixel_batch(
+        templates[rows], tgt_img, corners[best_tj[rows]], iterations=subpixel_iterations
+    )
+    ok &= score <= max_zmssd
+    rows, uv_t_level, score = rows[ok], uv_t_level[ok], score[ok]
+    if len(rows) == 0:
+        return results
+    uv_t = level_to_zero(uv_t_level, level)
+    xy_s = source.camera.unproject(uv0[rows])
+    xy_t = target.camera.unproject(uv_t)
+    p = triangulate(source.T_world_cam, xy_s, target.T_world_cam, xy_t)
+    good = np.all(np.isfinite(p), axis=1)
+    par = np.full(len(rows), -np.inf)
+    par[good] = parallax_deg(p[good], source.centre, target.centre)
+    good &= par >= min_parallax_deg
+    scale = float(1 << level)
+    e_s = np.full(len(rows), np.inf)
+    e_t = np.full(len(rows), np.inf)
+    e_s[good] = reprojection_px(source.T_world_cam, source.camera, p[good], uv0[rows][good]) / scale
+    e_t[good] = reprojection_px(target.T_world_cam, target.camera, p[good], uv_t[good]) / scale
+    good &= (e_s <= max_reprojection_px) & (e_t <= max_reprojection_px)
+    depth = np.full(len(rows), np.nan)
+    depth[good] = transform(source.T_cam_world, p[good])[:, 2]
+    good &= (depth >= depth_min * 0.5) & (depth <= depth_max * 2.0)
+    for k in np.flatnonzero(good).tolist():
+        r = int(rows[k])
+        results[int(live[r])] = EpipolarMatch(
+            uv0[r].copy(), uv_t[k].copy(), level, float(score[k]), float(second[r]), p[k].copy(), float(par[k])
+        )
+    return results

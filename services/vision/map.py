@@ -157,6 +157,37 @@ class Map:
             self.version += 1
         return len(bad)
 
+    def remove_keyframe(self, kf_id: int, min_observations: int = 2) -> tuple[int, int]:
+        """Remove a keyframe and its observations (keyframe culling). A point whose patch came from it is re-sourced
+        to the observing keyframe whose camera centre is nearest the removed one (its measurement there becomes the
+        patch centre, same pyramid level, same normal: the view most like the old source); a point left with fewer
+        than `min_observations` observations is removed. Returns (points removed, points re-sourced)."""
+        kf = self.keyframes.pop(kf_id, None)
+        if kf is None:
+            raise KeyError(f"keyframe {kf_id} not in the map")
+        if kf.fixed:
+            self.keyframes[kf_id] = kf
+            raise ValueError(f"keyframe {kf_id} is fixed (the map's gauge): it is never removed")
+        c = kf.centre
+        removed: list[int] = []
+        resourced = 0
+        for pid, p in self.points.items():
+            if p.observations.pop(kf_id, None) is None and p.source_kf != kf_id:
+                continue
+            live = [k for k in p.observations if k in self.keyframes]
+            if len(live) < min_observations:
+                removed.append(pid)
+                continue
+            if p.source_kf == kf_id:
+                k = min(live, key=lambda k: float(np.linalg.norm(self.keyframes[k].centre - c)))
+                p.source_kf = k
+                p.source_uv = np.asarray(p.observations[k], dtype=np.float64).reshape(2).copy()
+                resourced += 1
+        for pid in removed:
+            del self.points[pid]
+        self.version += 1
+        return len(removed), resourced
+
     def reset(self) -> None:
         """Throw everything away (the reset counter tells consumers that poses jump)."""
         self.keyframes.clear()

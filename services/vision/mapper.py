@@ -7,16 +7,28 @@ tracked pose (and optionally the tracker's measurements of existing points in it
    view), searched with its warped source patch (`patch.find_points`, shared with the tracker) around the
    projection; found (sub-pixel converged) points gain an observation;
 2. new points: the FAST corners of each pyramid level of the new keyframe that are not near an existing measurement,
-   best Shi-Tomasi score first, are searched along their epipolar curve in the nearest keyframe between
-   median depth / `depth_range_factor` and median depth x `depth_range_factor` (the median depth of the points the
-   new keyframe sees), triangulated and checked (epipolar.py); each new point's patch is the new keyframe's
+   best Shi-Tomasi score first (`max_new_points_per_level` of them), are searched along their epipolar curve in the
+   nearest keyframe (unless it is nearer than `epipolar_min_baseline_ratio` x the median depth: ORB-SLAM's rule)
+   between median depth / `depth_range_factor` and median depth x `depth_range_factor` (the median
+   depth of the points the new keyframe sees), all of a level together (epipolar.py `epipolar_search_batch`),
+   triangulated and checked, then accepted best corner first, each new point excluding the corners near it from
+   the rest (as a one-at-a-time search would); each new point's patch is the new keyframe's
    (source_kf = the new keyframe, source_level = the corner's level);
 3. the new points are re-found in up to `refind_neighbours` further nearby keyframes (PTAM's ReFindNewlyMade);
 4. local bundle adjustment (bundle.py): the new keyframe and its 4 nearest adjustable keyframes move, the other
-   keyframes that see their points are held; outliers culled.
+   keyframes that see their points are held; outliers culled;
+5. keyframe culling (`cull_keyframes`, ORB-SLAM's KeyFrameCulling), so a hovering drone that keeps adding keyframes
+   keeps a bounded map: while some keyframe other than a fixed one and the `keyframe_keep_newest` newest has at
+   least `keyframe_redundancy` of its points observed by `keyframe_redundant_observers` other keyframes, the most
+   redundant is removed (`Map.remove_keyframe`: its observations go, its points' patches move to the nearest
+   observing keyframe, points left with too few observations go); above `max_keyframes` the most redundant goes
+   regardless. (ORB-SLAM also asks the other observations to be at the same or a finer scale; the map keeps no
+   per-observation level, so it is not checked.)
 `run_idle(should_abort)` runs a global bundle adjustment when the map changed since the last one (aborted between LM
-iterations when `should_abort()` says a keyframe waits) and culls points the tracker often fails to find
-(`update_tracker_stats`: n_found / n_attempted below `cull_min_found_ratio` after `cull_min_attempts` searches).
+iterations when `should_abort()` says a keyframe waits) and culls points the tracker often fails to find (PTAM's bad
+points): the tracker's counts since its last report (`vision/stats`) are added up by `add_tracker_stats`, and
+`cull_tracker_outliers` removes points with n_found / n_attempted below `cull_min_found_ratio` after
+`cull_min_attempts` searches (mapper_core.py runs it as each report arrives).
 
 Versions: `map.version` grows with every change (keyframes, points, BA write-backs, culling); `map_update()` turns the
 map into the `vision/map` message (mapsync.map_to_update: positions, patch sources and normals per point, keyframe
@@ -29,7 +41,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -40,7 +52,7 @@ import numpy.typing as npt
 
 from schemas.map_update import MapUpdate
 from services.vision.bundle import BundleResult, global_bundle_adjust, local_bundle_adjust
-from services.vision.epipolar import EpipolarMatch, epipolar_search
+from services.vision.epipolar import epipolar_search_batch
 from services.vision.features import Corners, detect_fast, zero_to_level
 from services.vision.map import Keyframe, Map, MapPoint
 from services.vision.mapper_config import MapperConfig
@@ -49,7 +61,7 @@ from services.vision.patch import find_points
 from services.vision.se3 import transform
 
 FloatArray = npt.NDArray[np.float64]
-MapEvent = Literal["snapshot", "init", "init_failed", "keyframe", "bundle", "reset"]
+MapEvent = Literal["snapshot", "init", "init_failed", "keyframe", "bundle", "reset", "cull"]
 
 
 @dataclass
@@ -65,6 +77,8 @@ class KeyframeReport:
     n_new_refound: int = 0  # extra observations of the new points in other keyframes
     target_kf: int | None = None  # keyframe the epipolar search used
     ba: BundleResult | None = None
+    culled_keyframes: list[int] = field(default_factory=list)  # removed by keyframe culling after the insertion
+    culled_points: int = 0  # points removed with them (too few observations left)
     time_ms: float = 0.0
     stages_ms: dict[str, float] = field(default_factory=dict)
 
@@ -133,7 +147,9 @@ class Mapper:
         new_points: list[MapPoint] = []
         if target is not None:
             rep.target_kf = target.id
-            new_points, rep.n_candidates = self._add_new_points(kf, target)
+            baseline = float(np.linalg.norm(kf.centre - target.centre))
+            if baseline >= cfg.epipolar_min_baseline_ratio * self._depth_range(kf)[2]:
+                new_points, rep.n_candidates = self._add_new_points(kf, target)
         rep.n_new_points = len(new_points)
         rep.stages_ms["epipolar"] = (time.perf_counter() - t2) * 1e3
 
@@ -150,8 +166,59 @@ class Mapper:
             rep.ba = local_bundle_adjust(m, kf.id, config=cfg.bundle, should_abort=should_abort)
             rep.stages_ms["local_ba"] = (time.perf_counter() - t4) * 1e3
             self._log(f"local BA {kf.id}")
+        t5 = time.perf_counter()
+        rep.culled_keyframes, rep.culled_points = self.cull_keyframes()
+        rep.stages_ms["cull_keyframes"] = (time.perf_counter() - t5) * 1e3
         rep.time_ms = (time.perf_counter() - t0) * 1e3
         return rep
+
+    def keyframe_redundancy(self) -> dict[int, float]:
+        """Per keyframe, the fraction of the good points it observes that at least `keyframe_redundant_observers`
+        other keyframes observe too (1.0 for a keyframe that observes none: it holds nothing up)."""
+        m = self.map
+        need = self.config.keyframe_redundant_observers + 1  # observers including the keyframe itself
+        seen: dict[int, int] = dict.fromkeys(m.keyframes, 0)
+        redundant: dict[int, int] = dict.fromkeys(m.keyframes, 0)
+        for p in m.points.values():
+            if p.bad:
+                continue
+            obs = [k for k in p.observations if k in seen]
+            many = len(obs) >= need
+            for k in obs:
+                seen[k] += 1
+                redundant[k] += many
+        return {k: (redundant[k] / seen[k] if seen[k] else 1.0) for k in m.keyframes}
+
+    def cullable_keyframes(self) -> list[int]:
+        """Keyframes keyframe culling may remove: not fixed, not the first (lowest id), not among the newest."""
+        ids = sorted(self.map.keyframes)
+        keep = set(ids[:1]) | set(ids[-self.config.keyframe_keep_newest :])
+        return [k for k in ids if k not in keep and not self.map.keyframes[k].fixed]
+
+    def cull_keyframes(self) -> tuple[list[int], int]:
+        """Remove redundant keyframes, most redundant first, then the most redundant beyond `max_keyframes` (see the
+        module docstring). Returns (removed keyframe ids, points removed with them)."""
+        cfg = self.config
+        removed: list[int] = []
+        n_points = 0
+        while True:
+            candidates = self.cullable_keyframes()
+            if not candidates:
+                break
+            over_cap = len(self.map.keyframes) > cfg.max_keyframes
+            if not cfg.keyframe_culling and not over_cap:
+                break
+            red = self.keyframe_redundancy()
+            # Most redundant first; ties: the oldest (its view is the most likely to have been superseded).
+            k = max(candidates, key=lambda k: (red[k], -k))
+            if not over_cap and red[k] < cfg.keyframe_redundancy:
+                break
+            n, _ = self.map.remove_keyframe(k, cfg.bundle.min_observations)
+            n_points += n
+            removed.append(k)
+        if removed:
+            self._log(f"culled keyframes {removed}")
+        return removed, n_points
 
     def _refind(self, kf: Keyframe, pts: list[MapPoint]) -> tuple[int, int]:
         """Search points in a keyframe; found ones gain an observation. Returns (searched, found)."""
@@ -198,7 +265,8 @@ class Mapper:
         near = self.map.nearest_keyframes(kf.T_world_cam, 1, exclude=kf.id)
         return self.map.keyframes[near[0]] if near else None
 
-    def _depth_range(self, kf: Keyframe) -> tuple[float, float]:
+    def _depth_range(self, kf: Keyframe) -> tuple[float, float, float]:
+        """(segment start, segment end, median depth) [m] of the epipolar search from this keyframe."""
         cfg = self.config
         pw = np.array([p.p_world for p in self.map.points.values() if not p.bad and kf.id in p.observations])
         if len(pw) == 0:
@@ -206,12 +274,12 @@ class Mapper:
         z = transform(kf.T_cam_world, pw)[:, 2] if len(pw) else np.zeros(0)
         z = z[z > 0]
         med = float(np.median(z)) if len(z) else 2.0
-        return max(cfg.min_depth_m, med / cfg.depth_range_factor), med * cfg.depth_range_factor
+        return max(cfg.min_depth_m, med / cfg.depth_range_factor), med * cfg.depth_range_factor, med
 
     def _add_new_points(self, kf: Keyframe, target: Keyframe) -> tuple[list[MapPoint], int]:
         cfg = self.config
         m = self.map
-        d_min, d_max = self._depth_range(kf)
+        d_min, d_max, _ = self._depth_range(kf)
         existing = np.array([p.observations[kf.id] for p in m.points.values() if kf.id in p.observations]).reshape(
             -1, 2
         )
@@ -230,33 +298,38 @@ class Mapper:
             for q in zero_to_level(existing, level):
                 if np.all(np.isfinite(q)):
                     cv2.circle(mask, (round(q[0]), round(q[1])), r, 255, -1)
+            # The best corners not near an existing measurement, searched together (epipolar_search_batch), then
+            # accepted best first, each excluding the corners near it from the rest (as one at a time would).
             order = np.argsort(-corners.score)
-            n_level = 0
-            for i in order:
-                if n_level >= cfg.max_new_points_per_level:
-                    break
-                c = corners.uv[i]
-                x, y = round(c[0]), round(c[1])
-                if not (0 <= x < w and 0 <= y < h) or mask[y, x]:
-                    continue
-                n_level += 1
-                tried += 1
-                match: EpipolarMatch | None = epipolar_search(
-                    kf,
-                    level,
-                    c,
-                    target,
-                    d_min,
-                    d_max,
-                    line_px=cfg.epipolar_line_px,
-                    max_zmssd=64 * cfg.epipolar_max_rms_grey**2,
-                    ambiguity_ratio=cfg.ambiguity_ratio,
-                    ambiguity_exclusion_px=cfg.ambiguity_exclusion_px,
-                    min_parallax_deg=cfg.min_parallax_deg,
-                    max_reprojection_px=cfg.max_reprojection_px,
-                    subpixel_iterations=cfg.subpixel_iterations,
-                )
+            xs = np.round(corners.uv[order, 0]).astype(np.int64)
+            ys = np.round(corners.uv[order, 1]).astype(np.int64)
+            inside = (xs >= 0) & (xs < w) & (ys >= 0) & (ys < h)
+            free = np.zeros(len(order), dtype=bool)
+            free[inside] = mask[ys[inside], xs[inside]] == 0
+            pick = order[free][: cfg.max_new_points_per_level]
+            tried += len(pick)
+            if len(pick) == 0:
+                continue
+            matches = epipolar_search_batch(
+                kf,
+                level,
+                corners.uv[pick],
+                target,
+                d_min,
+                d_max,
+                line_px=cfg.epipolar_line_px,
+                max_zmssd=64 * cfg.epipolar_max_rms_grey**2,
+                ambiguity_ratio=cfg.ambiguity_ratio,
+                ambiguity_exclusion_px=cfg.ambiguity_exclusion_px,
+                min_parallax_deg=cfg.min_parallax_deg,
+                max_reprojection_px=cfg.max_reprojection_px,
+                subpixel_iterations=cfg.subpixel_iterations,
+            )
+            for i, match in zip(pick.tolist(), matches, strict=True):
                 if match is None:
+                    continue
+                x, y = round(corners.uv[i, 0]), round(corners.uv[i, 1])
+                if mask[y, x]:  # near a point made from a better corner of this batch
                     continue
                 mp = m.add_point(match.p_world, kf.id, level, match.uv_source)
                 mp.observations[kf.id] = match.uv_source.copy()
@@ -280,10 +353,24 @@ class Mapper:
             self._log("global BA" + (" (aborted)" if res.aborted else ""))
             if not res.aborted:
                 self._global_ba_version = self.map.version
-        n = self.cull_tracker_outliers()
-        if n and res is not None and not res.aborted:
-            self._global_ba_version = self.map.version  # removing points does not call for another solve
+        self.cull_tracker_outliers()
         return res
+
+    def add_tracker_stats(
+        self, point_ids: Sequence[int], found: Sequence[int], attempted: Sequence[int]
+    ) -> tuple[int, int]:
+        """Add the tracker's counts since its last report (`vision/stats`) to the points' totals. Returns (points
+        updated, ids not in the map: removed since, or never published yet)."""
+        n = unknown = 0
+        for pid, f, a in zip(point_ids, found, attempted, strict=True):
+            p = self.map.points.get(int(pid))
+            if p is None:
+                unknown += 1
+                continue
+            p.n_found += int(f)
+            p.n_attempted += int(a)
+            n += 1
+        return n, unknown
 
     def update_tracker_stats(self, stats: Mapping[int, tuple[int, int]]) -> None:
         """Tracker statistics per point id: (n_found, n_attempted), cumulative."""
@@ -301,7 +388,10 @@ class Mapper:
                 p.bad = True
                 n += 1
         if n:
+            solved = self._global_ba_version == self.map.version
             self.map.remove_bad_points()
+            if solved:
+                self._global_ba_version = self.map.version  # removing points does not call for another solve
             self._log(f"culled {n}")
         return n
 

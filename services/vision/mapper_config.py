@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from dronestab.tunables import check_tunables, tunable
+from dronestab.tunables import check_tunables, choice, tunable
 
 
 def _check(cond: bool, msg: str) -> None:
@@ -169,6 +169,10 @@ class MapperConfig:
     # epipolar segment from median depth / f to median depth * f
     depth_range_factor: float = tunable(4.0, "-", 1.1, 100.0)
     min_depth_m: float = tunable(0.05, "m", 1e-3, 10.0)  # the segment never starts closer than this
+    # no epipolar search when the baseline to the target keyframe is below this x the new keyframe's median scene
+    # depth (ORB-SLAM's CreateNewMapPoints: 0.01; ~0.6 deg of parallax at that depth, barely above
+    # `min_parallax_deg`): a keyframe forced while hovering makes no points worth its search time
+    epipolar_min_baseline_ratio: float = tunable(0.01, "-", 0.0, 1.0)
     # candidate corners this close to the epipolar curve are compared
     epipolar_line_px: float = tunable(1.5, "level px", 0.1, 20.0)
     # max RMS zero-mean patch difference of an epipolar match
@@ -186,10 +190,34 @@ class MapperConfig:
     cull_min_attempts: int = tunable(20, "searches", 1, 100000)
     # points found in fewer of the tracker's searches are removed
     cull_min_found_ratio: float = tunable(0.3, "-", 0.0, 1.0)
+    # Keyframe culling (mapper.py `cull_keyframes`, after every keyframe insertion), so the map stays bounded while
+    # the drone hovers and keyframes keep coming (ORB-SLAM's KeyFrameCulling): a keyframe is redundant when at least
+    # `keyframe_redundancy` of the points it observes are observed by at least `keyframe_redundant_observers` other
+    # keyframes; the most redundant goes first, one at a time. Never culled: a fixed keyframe (the first: the map's
+    # gauge) and the `keyframe_keep_newest` newest. A culled keyframe's observations go with it, its points' patches
+    # move to the nearest observing keyframe, points left with fewer than `bundle.min_observations` observations go.
+    keyframe_culling: bool = choice(True, (True, False))  # the redundancy rule (false: only the hard cap culls)
+    # fraction of a keyframe's points seen by enough other keyframes that makes it redundant (ORB-SLAM: 0.9)
+    keyframe_redundancy: float = tunable(0.9, "-", 0.5, 1.0)
+    # other keyframes that must see a point for it to count as redundant (ORB-SLAM: 3)
+    keyframe_redundant_observers: int = tunable(3, "keyframes", 1, 20)
+    keyframe_keep_newest: int = tunable(3, "keyframes", 1, 100)  # the newest keyframes are never culled
+    # Hard cap, the last resort (a drone that keeps moving to new places makes keyframes that are not redundant):
+    # above it the most redundant cullable keyframe goes regardless. Local BA stays bounded anyway (5 keyframes); the
+    # idle global BA grows with the map: measured on synthetic maps (every keyframe seeing every point in view),
+    # 10 keyframes x 1500 points 0.8 s, 30 x 2000 3.2 s, 60 x 3000 17 s (4 LM iterations; aborted between iterations
+    # when a keyframe waits). A hovering drone stays far below it (5 keyframes over a 2-minute hover with one forced
+    # every second: tests/unit/test_vision_map_bounds.py).
+    max_keyframes: int = tunable(30, "keyframes", 3, 10000)  # keyframes in the map at most
 
     def __post_init__(self) -> None:
         check_tunables(self, ValueError)
         _check(
             len(self.new_point_levels) > 0 and all(0 <= lv <= 5 for lv in self.new_point_levels),
             f"new_point_levels {self.new_point_levels} must be a non-empty tuple of levels in [0, 5]",
+        )
+        _check(
+            self.max_keyframes > self.keyframe_keep_newest,
+            f"max_keyframes = {self.max_keyframes} keyframes must exceed keyframe_keep_newest = "
+            f"{self.keyframe_keep_newest} keyframes (the newest are never culled)",
         )

@@ -13,6 +13,10 @@
   kept, the next `init1` starts over). The map's keyframe ids are the tracker's candidate ids.
 - other candidates: `Mapper.add_keyframe` (re-find points, new points by epipolar search, local bundle adjustment).
 - `idle(should_abort)`: global bundle adjustment and culling while nothing waits.
+- `on_stats(PointStats)`: the tracker's per-point found/attempted counts since its last report (`vision/stats`) are
+  added to the map's points and the points the tracker keeps failing to find are removed at once (PTAM's bad
+  points); a snapshot with event "cull" when any went, so the tracker's mirror drops them with the next frame.
+  Counts for another map (reset counter) are ignored.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import numpy as np
 
 from schemas.keyframe import KeyframeCandidate
 from schemas.map_update import MapUpdate
+from schemas.point_stats import PointStats
 from services.vision.init import Initialiser, build_keyframe
 from services.vision.map import Camera, Map
 from services.vision.mapper import Mapper
@@ -42,6 +47,10 @@ class MapperStats:
     keyframes_added: int = 0
     idle_runs: int = 0
     trail_frames: int = 0
+    stats_reports: int = 0  # vision/stats reports applied
+    stats_ignored: int = 0  # ... ignored (another map, or none yet)
+    points_culled: int = 0  # removed for the tracker's statistics
+    keyframes_culled: int = 0  # removed by keyframe culling
     last_ms: float = 0.0
     last_message: str = ""
 
@@ -178,9 +187,26 @@ class MapperCore:
                             frame_number=c.frame_number, t_sample_ns=c.t_sample_ns)  # fmt: skip
         uv = np.asarray(c.measured_uv, dtype=np.float64).reshape(-1, 2)
         measured = {pid: uv[i] for i, pid in enumerate(c.measured_ids) if pid in self.map.points}
-        self.mapper.add_keyframe(kf, measured)
+        rep = self.mapper.add_keyframe(kf, measured)
         self.stats.keyframes_added += 1
-        return self._update(c.t_sample_ns, "keyframe")
+        self.stats.keyframes_culled += len(rep.culled_keyframes)
+        msg = (f"keyframes {rep.culled_keyframes} culled (redundant), {rep.culled_points} points with them"
+               if rep.culled_keyframes else "")  # fmt: skip
+        return self._update(c.t_sample_ns, "keyframe", msg)
+
+    def on_stats(self, s: PointStats) -> MapUpdate | None:
+        """Add the tracker's counts to the map and cull bad points; a "cull" snapshot if any were removed."""
+        if self.mapper is None or s.reset_counter != self.map.reset_counter:
+            self.stats.stats_ignored += 1
+            return None
+        self.stats.stats_reports += 1
+        self.mapper.add_tracker_stats(s.point_ids, s.found, s.attempted)
+        n = self.mapper.cull_tracker_outliers()
+        if not n:
+            return None
+        self.stats.points_culled += n
+        log.info("culled %d points the tracker keeps failing to find (%d left)", n, len(self.map.points))
+        return self._update(s.t_sample_ns, "cull", f"{n} points culled from the tracker's statistics")
 
     def idle(self, should_abort: object) -> MapUpdate | None:
         """Global bundle adjustment/culling while idle; a snapshot when the map changed."""

@@ -5,6 +5,10 @@ patch source (keyframe id, pyramid level, level-0 pixel) and normal, and every k
 images of the keyframes it sent as candidates (they never travel back), so `apply_update` rebuilds the mirror's
 points and keyframe poses from the snapshot and keeps the keyframes' pyramids; the tracker's per-point statistics
 (found/attempted) survive updates for points that stay. A snapshot with a higher reset counter replaces everything.
+Culling travels the same way: a keyframe the mapper removed is missing from the snapshot's keyframe ids and leaves
+the mirror (core.py then drops its stored image), its points arrive with their new patch source, and points the
+mapper culled (from the tracker's `vision/stats`, or with a keyframe) are simply absent; the tracker keeps tracking
+on the new mirror from the next frame.
 Points whose source keyframe the tracker does not hold (it restarted) are dropped from the mirror and counted.
 """
 

@@ -8,15 +8,18 @@ Tracker process (`VisionService`, liveliness `alive/vision`):
   slow frame makes the tracker skip frames, never fall behind); `link/navdata`, `fusion/state` are latest-value;
   `vision/map` snapshots are queued for the worker.
 - the worker (`vision-tracker`) owns `TrackerCore`: applies map snapshots, tracks the newest frame, publishes
-  `vision/pose` for every frame it tracks and `vision/keyframe` candidates.
+  `vision/pose` for every frame it tracks and `vision/keyframe` candidates, and every
+  `TrackerConfig.stats_period_s` the per-point found/attempted counts since the last report (`vision/stats`,
+  lossless: the mapper adds them up and culls the points the tracker keeps failing to find).
 - `ops/keyframe` (the paper's initialisation steps, or a keyframe on request) runs under the core's lock; the
   second initialisation step's reply waits (bounded) for the mapper's answer.
 - it starts the mapper as a child process and restarts it if it dies (the new mapper starts an empty map; the
   tracker sees the reset and initialises again on request).
 
 Mapper process (`MapperService`, liveliness `alive/mapper`): `vision/keyframe` candidates in arrival order into
-`MapperCore`; a snapshot on `vision/map` after every change; global bundle adjustment when idle, aborted between
-iterations as soon as a candidate waits.
+`MapperCore`; `vision/stats` reports applied before each candidate (culled points go out as a "cull" snapshot); a
+snapshot on `vision/map` after every change; global bundle adjustment when idle, aborted between iterations as soon
+as a candidate waits.
 """
 
 from __future__ import annotations
@@ -35,11 +38,13 @@ import numpy as np
 
 from dronestab.runner import run_until_stopped
 from schemas import topics
+from schemas.base import now_ns
 from schemas.fusion_state import FusionState
 from schemas.keyframe import KeyframeCandidate
 from schemas.map_update import MapUpdate
 from schemas.navdata import Navdata
 from schemas.ops import OpsReply, OpsRequest
+from schemas.point_stats import PointStats
 from schemas.video import VideoFrame
 from schemas.vision_pose import VisionPose
 from services.vision.camera import FovCamera
@@ -56,6 +61,7 @@ STATUS_PERIOD_S: Final = 5.0  # [s] between status log lines
 VIDEO_QUEUE_MAX: Final = 120  # access units waiting for the decoder (4 s at 30 Hz)
 INIT_REPLY_TIMEOUT_S: Final = 20.0  # [s] longest wait for the mapper's initialisation answer
 MAPPER_RESTART_S: Final = 1.0  # [s] delay before restarting a dead mapper
+STATS_QUEUE_MAX: Final = 120  # vision/stats reports waiting for the mapper (2 min at 1 Hz, behind a long solve)
 
 
 class VisionService:
@@ -89,6 +95,7 @@ class VisionService:
         self.published = 0
         self._pose_pub = bus.publisher(topics.VISION_POSE, VisionPose)
         self._kf_pub = bus.publisher(topics.VISION_KEYFRAME, KeyframeCandidate, lossless=True)
+        self._stats_pub = bus.publisher(topics.VISION_STATS, PointStats, lossless=True)
         self._nav = bus.subscribe_latest(topics.LINK_NAVDATA, Navdata)
         self._fusion = bus.subscribe_latest(topics.FUSION_STATE, FusionState)
         bus.subscribe(topics.LINK_VIDEO, VideoFrame, self._on_unit)
@@ -166,8 +173,15 @@ class VisionService:
 
     def _track_loop(self) -> None:
         next_status = time.monotonic() + STATUS_PERIOD_S
+        next_stats = time.monotonic() + self.core.tracker.config.stats_period_s
         try:
             while not self._stop.is_set():
+                if time.monotonic() >= next_stats:
+                    next_stats = time.monotonic() + self.core.tracker.config.stats_period_s
+                    with self.lock:
+                        report = self.core.point_stats(now_ns())
+                    if report is not None:
+                        self._stats_pub.put(report)
                 with self._newest_cv:
                     if self._newest is None:
                         self._newest_cv.wait(timeout=0.2)
@@ -276,8 +290,10 @@ class MapperService:
         self.stopped = threading.Event()
         self._stop = threading.Event()
         self._q: queue.Queue[KeyframeCandidate] = queue.Queue(200)
+        self._stats: queue.Queue[PointStats] = queue.Queue(STATS_QUEUE_MAX)
         self._pub = bus.publisher(topics.VISION_MAP, MapUpdate, lossless=True)
         bus.subscribe(topics.VISION_KEYFRAME, KeyframeCandidate, self._on_candidate)
+        bus.subscribe(topics.VISION_STATS, PointStats, self._on_stats)
         self._thread = threading.Thread(target=self._run, name="vision-mapper", daemon=True)
         self.published = 0
         self.skipped_trails = 0
@@ -288,6 +304,20 @@ class MapperService:
             self._q.put_nowait(c)
         except queue.Full:
             log.error("mapper queue full: keyframe candidate %d dropped", c.keyframe_id)
+
+    def _on_stats(self, s: PointStats) -> None:
+        try:
+            self._stats.put_nowait(s)
+        except queue.Full:
+            log.warning("mapper statistics queue full: a vision/stats report dropped")
+
+    def _apply_stats(self) -> None:
+        while True:
+            try:
+                s = self._stats.get_nowait()
+            except queue.Empty:
+                return
+            self._publish(self.core.on_stats(s))
 
     def start(self) -> None:
         self._thread.start()
@@ -308,6 +338,7 @@ class MapperService:
                 if self._parent is not None and os.getppid() != self._parent:
                     log.warning("the tracker process that started this mapper is gone: stopping")
                     break
+                self._apply_stats()
                 try:
                     c = self._q.get(timeout=self.IDLE_AFTER_S)
                 except queue.Empty:
@@ -329,8 +360,10 @@ class MapperService:
                     next_status = time.monotonic() + STATUS_PERIOD_S
                     s = self.core.stats
                     log.info("mapper: %d keyframes, %d points; candidates %d, inits %d (failed %d), last %.0f ms, "
-                             "published %d", len(self.core.map.keyframes), len(self.core.map.points), s.candidates,
-                             s.inits, s.init_failures, s.last_ms, self.published)  # fmt: skip
+                             "published %d; culled %d keyframes, %d points (%d stats reports)",
+                             len(self.core.map.keyframes), len(self.core.map.points), s.candidates, s.inits,
+                             s.init_failures, s.last_ms, self.published, s.keyframes_culled, s.points_culled,
+                             s.stats_reports)  # fmt: skip
         except Exception:
             log.exception("mapper died")
         finally:

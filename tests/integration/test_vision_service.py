@@ -17,7 +17,7 @@ from collections.abc import Callable, Iterator
 import pytest
 
 from dronestab.bus import Bus
-from schemas import FusionState, MapUpdate, Navdata, OpsRequest, SimTruth, VisionPose
+from schemas import FusionState, MapUpdate, Navdata, OpsRequest, PointStats, SimTruth, VisionPose
 from tests.integration.conftest import service_processes, wait_until
 
 pytestmark = pytest.mark.integration
@@ -45,6 +45,7 @@ def test_vision_initialises_tracks_and_recovers_from_a_covered_lens(stack: Bus) 
     state = bus.subscribe_latest("fusion/state", FusionState)
     pose = bus.subscribe_latest("vision/pose", VisionPose)
     vmap = bus.subscribe_latest("vision/map", MapUpdate)
+    stats = bus.subscribe_latest("vision/stats", PointStats)
     poses = bus.subscribe_fifo("vision/pose", VisionPose, maxlen=10_000)
     wait_until(lambda: (n := nav.get()) is not None and n.ctrl_state_name == "LANDED", 20, "landed navdata")
     wait_until(lambda: (p := pose.get()) is not None and p.quality == "lost", 20, "vision/pose before the map")
@@ -58,6 +59,9 @@ def test_vision_initialises_tracks_and_recovers_from_a_covered_lens(stack: Bus) 
     assert m is not None and m.event in ("init", "keyframe", "bundle") and len(m.point_ids) >= 100, m
     wait_until(lambda: (p := pose.get()) is not None and p.quality == "good" and p.scale_status == "metric", 5,
                "good metric tracking")  # fmt: skip
+    # The tracker reports its point statistics on this map to the mapper (every TrackerConfig.stats_period_s = 1 s).
+    wait_until(lambda: (st := stats.get()) is not None and st.reset_counter == m.reset_counter and
+               len(st.point_ids) >= 30 and sum(st.found) > 0, 3, "vision/stats of the map's points")  # fmt: skip
     wait_until(lambda: (s := state.get()) is not None and s.vision_used, 5, "fusion using the visual pose")
     # Fusion may still drop the visual pose for a moment right after the map appears (its scale settles: the
     # navdata-only displacement the map was aligned with was biased): hold is granted once it uses it steadily.

@@ -40,7 +40,7 @@ def test_scanner_reads_the_services_bus_calls() -> None:
     assert w["control"].requests == {"land", "keyframe"}  # through its OpsPort
     assert topics.SIM_TRUTH in w["viewer"].subscribes  # a loop over self._handlers, a dict literal
     assert topics.VISION_KEYFRAME not in w["viewer"].subscribes
-    assert w["mapper"].subscribes == {topics.VISION_KEYFRAME}  # one class of a two-class module
+    assert w["mapper"].subscribes == {topics.VISION_KEYFRAME, topics.VISION_STATS}  # one class of a two-class module
     assert ANY in w["ops"].requests  # `dronestab ctl VERB`
 
 

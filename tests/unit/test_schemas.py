@@ -74,6 +74,9 @@ EXAMPLES: dict[type[s.Message], s.Message] = {
         keyframe_ids=[0],
         keyframe_poses=[0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0],
     ),
+    s.PointStats: s.PointStats(
+        reset_counter=1, map_version=7, period_s=1.0, frames=30, point_ids=[1, 2], found=[3, 0], attempted=[30, 29]
+    ),
     s.FusionState: s.FusionState(
         state=STATE,
         predicted=STATE,
@@ -154,6 +157,10 @@ def test_shape_checks() -> None:
         s.MapUpdate(point_ids=[1], points=[0.0])
     with pytest.raises(ValueError, match="width"):
         s.KeyframeCandidate(width=2, height=2, image_gray=b"abc")
+    with pytest.raises(ValueError, match="one count per point id"):
+        s.PointStats(point_ids=[1, 2], found=[0], attempted=[1, 1])
+    with pytest.raises(ValueError, match="found 5 must be in"):
+        s.PointStats(point_ids=[1], found=[5], attempted=[3])
     with pytest.raises(ValueError, match="unit length"):
         s.Quat(1.0, 1.0, 0.0, 0.0)
     with pytest.raises(ValueError, match="finite"):

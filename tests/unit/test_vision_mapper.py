@@ -5,6 +5,7 @@ map updates."""
 from __future__ import annotations
 
 import copy
+import math
 
 import numpy as np
 import pytest
@@ -12,7 +13,7 @@ import pytest
 from services.sim.renderer import Renderer
 from services.sim.scene import load_scene
 from services.vision.camera import FovCamera
-from services.vision.epipolar import epipolar_search, parallax_deg, triangulate
+from services.vision.epipolar import epipolar_search, epipolar_search_batch, parallax_deg, triangulate
 from services.vision.init import Initialiser, build_keyframe
 from services.vision.map import Map
 from services.vision.mapper import Mapper
@@ -209,3 +210,28 @@ def test_epipolar_search_rejects_a_featureless_target(world, mapped):
     blank = build_keyframe(99, np.full_like(world["img3"], 100), mapper.map.keyframes[1].T_world_cam, CAMERA)
     c = kf.corners[0].uv[int(np.argmax(kf.corners[0].score))]
     assert epipolar_search(kf, 0, c, blank, 0.5, 10.0) is None
+
+
+def test_batched_epipolar_search_matches_the_one_corner_search(world) -> None:
+    """`epipolar_search_batch` (what the mapper runs) decides exactly as `epipolar_search` corner by corner, with the
+    same matches (sub-pixel positions to 0.01 px, points to 1 mm), on every level of a real keyframe."""
+    m = copy.deepcopy(world["map"])
+    mapper = Mapper(m)
+    kf = build_keyframe(m.new_keyframe_id(), world["img3"], world["T3_map"], CAMERA)
+    m.add_keyframe(kf)
+    target = mapper._epipolar_target(kf)
+    assert target is not None
+    d_min, d_max, _ = mapper._depth_range(kf)
+    n_matches = 0
+    for level in range(4):
+        corners = kf.corners[level].uv[np.argsort(-kf.corners[level].score)[:120]]
+        one = [epipolar_search(kf, level, c, target, d_min, d_max) for c in corners]
+        batch = epipolar_search_batch(kf, level, corners, target, d_min, d_max)
+        assert [a is None for a in one] == [b is None for b in batch], level
+        for a, b in zip(one, batch, strict=True):
+            if a is not None and b is not None:
+                n_matches += 1
+                np.testing.assert_allclose(b.uv_target, a.uv_target, atol=0.01)
+                np.testing.assert_allclose(b.p_world, a.p_world, atol=1e-3)
+                assert b.level == a.level and math.isclose(b.second_score, a.second_score, rel_tol=1e-3, abs_tol=1.0)
+    assert n_matches >= 100
