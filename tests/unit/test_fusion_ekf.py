@@ -47,6 +47,22 @@ class Script:
         return sorted(self.events, key=lambda e: (e[2].t_sample_ns, {"command": -1, "navdata": 0, "vision": 1}[e[1]]))
 
 
+RESET_MAP_T = np.eye(4)  # world → map after a scripted map reset: a new map frame, turned 1.2 rad and shifted
+RESET_MAP_T[:3, :3] = rotation_world_body(0.0, 0.0, 1.2)
+RESET_MAP_T[:3, 3] = (3.0, -1.0, 0.5)
+
+
+def camera_in_map(x: np.ndarray, map_T: np.ndarray, R_bc: np.ndarray, t_bc: np.ndarray) -> np.ndarray:
+    """T_map_cam of the state x (16-state) through the world → map transform and the camera mount."""
+    T_wb = np.eye(4)
+    T_wb[:3, :3] = rotation_world_body(x[m.ROLL], x[m.PITCH], x[m.YAW])
+    T_wb[:3, 3] = x[:3]
+    T_bc = np.eye(4)
+    T_bc[:3, :3], T_bc[:3, 3] = R_bc, t_bc
+    result: np.ndarray = map_T @ T_wb @ T_bc
+    return result
+
+
 def scripted(
     duration_s: float,
     *,
@@ -115,15 +131,8 @@ def scripted(
         if vision and k % 7 == 0 and ts > 0.5:  # ~28.6 Hz
             if map_reset_at is not None and ts >= map_reset_at and reset_counter == 0:
                 reset_counter = 1
-                map_T = np.eye(4)
-                map_T[:3, :3] = rotation_world_body(0.0, 0.0, 1.2)
-                map_T[:3, 3] = (3.0, -1.0, 0.5)
-            T_wb = np.eye(4)
-            T_wb[:3, :3] = rotation_world_body(x[m.ROLL], x[m.PITCH], x[m.YAW])
-            T_wb[:3, 3] = x[:3]
-            T_bc = np.eye(4)
-            T_bc[:3, :3], T_bc[:3, 3] = R_bc, t_bc
-            T_mc = map_T @ T_wb @ T_bc
+                map_T = RESET_MAP_T
+            T_mc = camera_in_map(x, map_T, R_bc, t_bc)
             pos = T_mc[:3, 3] + 0.003 * rng.standard_normal(3)
             if any(abs(ts - to) < 0.02 for to in outliers):
                 pos = pos + np.array([0.5, 0.4, -0.3])
@@ -311,17 +320,9 @@ def test_the_state_is_published_in_the_visual_map_as_the_trackers_prior() -> Non
     st: FusionState = core.state_at(core.filter_time_ns())
     assert st.map_reset_counter == 1
     x = _truth(sc, core)
-    cfg = FusionConfig()
-    R_bc, t_bc = camera_mount(cfg)
-    map_T = np.eye(4)
-    map_T[:3, :3] = rotation_world_body(0.0, 0.0, 1.2)
-    map_T[:3, 3] = (3.0, -1.0, 0.5)
-    T_wb = np.eye(4)
-    T_wb[:3, :3] = rotation_world_body(x[m.ROLL], x[m.PITCH], x[m.YAW])
-    T_wb[:3, 3] = x[:3]
-    T_bc = np.eye(4)
-    T_bc[:3, :3], T_bc[:3, 3] = R_bc, t_bc
-    truth = map_T @ T_wb @ T_bc
+    R_bc, t_bc = camera_mount(FusionConfig())
+    map_T = RESET_MAP_T
+    truth = camera_in_map(x, map_T, R_bc, t_bc)
     T = np.array(st.T_map_cam).reshape(4, 4)
     assert np.linalg.norm(T[:3, 3] - truth[:3, 3]) < 0.02
     dR = T[:3, :3].T @ truth[:3, :3]
