@@ -13,6 +13,8 @@ Publishing: a command only while a flying mode is active (idle publishes nothing
 flying mode ends; after an emergency nothing at all); the status on every tick. The state → command latency
 (fusion's `t_pub_ns` to our publish) is recorded per tick; `latency_ms()` gives its median and p99.
 Liveliness: the bus declares `alive/control`.
+Restarts (resume.py): with a resume file the control thread keeps a note of the hold it flies; a process started
+while a fresh note lies there (the supervisor restarting a killed control) asks that hold itself.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from schemas.control_command import ControlCommand
 from schemas.control_status import ControlStatus
@@ -35,6 +38,7 @@ from schemas.navdata import Navdata
 from schemas.ops import OpsReply, OpsRequest
 from services.control.config import ControlConfig
 from services.control.controller import Controller, Ticket
+from services.control.resume import NOTE_PERIOD_S, RESUMABLE_PROGRAMS, ResumeNote, read_note, remove_note, write_note
 
 log = logging.getLogger(__name__)
 
@@ -75,7 +79,13 @@ class _PendingOp:
 class ControlService:
     """Wires a `Controller` to the bus (see the module docstring). `clock_ns` is the bus clock."""
 
-    def __init__(self, cfg: ControlConfig, bus: object, clock_ns: Callable[[], int] = time.time_ns) -> None:
+    def __init__(
+        self,
+        cfg: ControlConfig,
+        bus: object,
+        clock_ns: Callable[[], int] = time.time_ns,
+        resume_file: Path | None = None,
+    ) -> None:
         from dronestab.bus import Bus
 
         assert isinstance(bus, Bus)
@@ -97,6 +107,12 @@ class ControlService:
         self.commands = 0
         self.last_status: ControlStatus | None = None
         self._died = threading.Event()
+        self._resume_file = resume_file
+        self._resume = read_note(resume_file) if resume_file is not None else None  # the previous process's hold
+        self._resume_refusal = ""
+        self._note_written_ns = 0  # when this process last wrote the note (0: it has none out)
+        if self._resume is not None:
+            log.info("found the previous control process's note (%s): resuming it once the drone flies", self._resume)
         for verb in ("hold", "goto", "init"):
             bus.serve_ops(verb, self._handle_op)
 
@@ -121,6 +137,8 @@ class ControlService:
                 self._pub_cmd.put(ControlCommand(hover=True, t_sample_ns=self.now_ns(), ttl_ms=self.cfg.command_ttl_ms))
             except Exception:  # the session may be closing
                 log.debug("final hover not published", exc_info=True)
+        if self._resume_file is not None:  # a clean stop: nothing for a next process to resume
+            remove_note(self._resume_file)
         self._port.shutdown()
 
     def latency_ms(self) -> tuple[float, float, int]:
@@ -171,6 +189,8 @@ class ControlService:
         # Requests after the tick: they are judged on this tick's inputs (not the previous tick's navdata, which
         # may still say TRANS_TAKEOFF a moment after the drone reports hovering); they act from the next tick on.
         self._drain_ops(now)
+        if self._resume_file is not None:
+            self._resume_step(state, now, self._resume_file)
         if out.command is not None:
             self._pub_cmd.put(out.command)
         if fresh and state is not None and out.command is not None and state.t_pub_ns > 0:
@@ -181,6 +201,42 @@ class ControlService:
         with self._lock:
             self.ticks += 1
             self.commands += out.command is not None
+
+    def _resume_step(self, state: FusionState | None, now_ns: int, path: Path) -> None:
+        """Resume the previous process's hold (until it is done, superseded or too old); keep our own note."""
+        note = self._resume
+        if note is not None:
+            if self.controller.queue.active:
+                log.info("not resuming the previous control process's hold: an operator request came first")
+                self._resume = None
+            elif not note.fresh(now_ns):
+                log.warning("not resuming the previous control process's hold: its note is %.1f s old (%s)",
+                            note.age_s(now_ns), self._resume_refusal or "the drone never flew")  # fmt: skip
+                self._resume = None
+                remove_note(path)
+            else:
+                ticket = self.controller.request(note.request(state), now_ns)
+                if ticket.accepted:
+                    log.warning("resumed the previous control process's %s (note %.2f s old): %s", note.program,
+                                note.age_s(now_ns), ticket.message)  # fmt: skip
+                    self._resume = None
+                else:
+                    self._resume_refusal = ticket.message  # asked again on the next tick
+                return
+        queue = self.controller.queue
+        target = queue.current.target() if queue.active and queue.current is not None else None
+        if queue.name not in RESUMABLE_PROGRAMS or target is None or state is None:
+            if self._note_written_ns:
+                remove_note(path)
+                self._note_written_ns = 0
+        elif now_ns - self._note_written_ns >= NOTE_PERIOD_S * 1e9:
+            note = ResumeNote(now_ns, queue.name, target.x, target.y, target.z, target.yaw, state.reset_counter)
+            try:
+                write_note(path, note)
+                self._note_written_ns = now_ns
+            except OSError as exc:
+                log.warning("cannot write the resume note %s: %s", path, exc)
+                self._note_written_ns = now_ns  # retried after NOTE_PERIOD_S
 
     def _drain_ops(self, now_ns: int) -> None:
         while True:
@@ -232,10 +288,14 @@ class ControlService:
 
 
 def run_control(
-    cfg: ControlConfig, bus: object, duration_s: float | None = None, stop: threading.Event | None = None
+    cfg: ControlConfig,
+    bus: object,
+    duration_s: float | None = None,
+    stop: threading.Event | None = None,
+    resume_file: Path | None = None,
 ) -> int:
     """Run the control service until `stop` is set, the duration ends, or its loop dies; 0 on a clean stop."""
-    svc = ControlService(cfg, bus)
+    svc = ControlService(cfg, bus, resume_file=resume_file)
     svc.start()
     deadline = None if duration_s is None else time.monotonic() + duration_s
     stop = stop or threading.Event()

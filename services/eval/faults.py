@@ -23,6 +23,17 @@ an `ops/emergency` — and watch the bus until `observe_s` after the fault is ov
 
 - baseline_m: the worst error over the settled hold just before the injection (what it wanders without a fault).
 
+Process faults (`kill-<service>`, `stop-<service>`): the stack runs under the supervisor itself
+(`services.supervisor.supervisor.Supervisor` on a thread of this process, its own router on a free port), as
+`dronestab up` runs it, so a dead service is restarted as in production; the signal goes to the service's process
+(the pid from the supervisor; vision's mapper is the tracker's child process). `kill-*`: SIGKILL during the hold;
+`stop-*`: SIGSTOP for 3 s, then SIGCONT (hung, not dead). Extra per row: the liveliness token's disappearance as a
+detector (`token-gone`), `back_s` (the kill or the SIGCONT → the service's token back: for a kill, the restart),
+`recovered_s` counted from the kill or the SIGCONT, `link-ttl-hover` (the link turned a stale command into the
+firmware hover: link/status hover_fallbacks), and what the supervisor did (restarts; for a merely stopped process
+its policy is to log that the token vanished while the process runs and leave it alone). The sim is not signalled
+(it is the drone); vision rows need `--mode vision`.
+
 `ok` applies the issue's criteria to each row. The table goes to stdout, everything to `--json`.
 """
 
@@ -31,7 +42,9 @@ from __future__ import annotations
 import collections
 import json
 import math
+import os
 import re
+import signal
 import threading
 import time
 from collections.abc import Sequence
@@ -40,13 +53,25 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import zenoh
 
 from dronestab.bus import Bus, BusOptions, open_router
-from schemas import ControlCommand, ControlStatus, FusionState, LinkStatus, Navdata, OpsRequest, SimTruth, VisionPose
+from schemas import (
+    ControlCommand,
+    ControlStatus,
+    FusionState,
+    LinkStatus,
+    Navdata,
+    OpsRequest,
+    SimTruth,
+    VisionPose,
+    topics,
+)
 from services.eval.garbage import BusGarbage
 from services.eval.hold import HOLD_POINT_WINDOW_S, _free_port, _spawn, _stop
 from services.link.convert import command_to_pcmd
 from services.ops.mission import hold_here, init_map
+from services.supervisor.supervisor import ServiceSpec, Supervisor, dronestab_argv
 
 MODES = ("oracle", "vision")
 CLIMB_S = 2.0  # [s] after the take-off reply
@@ -56,6 +81,10 @@ TRACKING_BACK_S = 1.0  # [s] the issue's limit for the tracker after the view re
 RESTORE_S = 2.0  # [s] the controller must be back in its loop within this after a fault ends (hold faults)
 TAKEOFF_ATTEMPTS = 3  # take-off asked again while the link reports no navdata yet
 NAVDATA_RATE_DROP = 0.9  # [-] a link/status rate below this fraction of the pre-fault rate flags navdata loss
+RESTART_S = 2.0  # [s] the issue's limit: a killed service is back (its liveliness token) within this
+STOP_S = 3.0  # [s] how long a stop-* row keeps the process stopped (SIGSTOP → SIGCONT)
+LEASE_S = 1.0  # [s] the bus's liveliness lease (dronestab/bus.py): a hung process's token vanishes after about this
+DETECT_SLACK_S = 0.5  # [s] allowed on top of the lease for the hang to be seen (keep-alive period, a loaded machine)
 
 
 @dataclass(frozen=True)
@@ -71,6 +100,7 @@ class Step:
     battery_pct: float | None = None
     camera: str = ""
     dy_m: float = 0.0
+    service: str = ""  # kill | stop | cont: whose process
 
 
 @dataclass(frozen=True)
@@ -87,6 +117,25 @@ class Plan:
     view: bool = False  # a video fault: measure tracking back after the view returns
     control_args: tuple[str, ...] = ()
     detect_from_s: float = 0.0  # [s] detection latency counted from this step time (the emergency request)
+    process: str = ""  # kill | stop: a process fault on `service` (the stack runs under the supervisor)
+    service: str = ""
+    vision_only: bool = False  # the service exists only in vision mode
+
+
+PROCESS_DETECTORS = ("token-gone", "control-hover", "link-ttl-hover")
+
+
+def _kill_plan(service: str, vision_only: bool = False, detectors: tuple[str, ...] = ()) -> Plan:
+    return Plan(f"kill-{service}", f"SIGKILL of the {service} process during the hold (the supervisor restarts it)",
+                (Step(0, "kill", service=service),), 0.0, 8.0, 0.10, detectors=PROCESS_DETECTORS + detectors,
+                process="kill", service=service, vision_only=vision_only)  # fmt: skip
+
+
+def _stop_plan(service: str, vision_only: bool = False, detectors: tuple[str, ...] = ()) -> Plan:
+    return Plan(f"stop-{service}", f"SIGSTOP of the {service} process for {STOP_S:.0f} s, then SIGCONT (hung)",
+                (Step(0, "stop", service=service), Step(STOP_S, "cont", service=service)), STOP_S, 6.0,
+                detectors=PROCESS_DETECTORS + detectors, process="stop", service=service,
+                vision_only=vision_only)  # fmt: skip
 
 
 def _fault(t: float, name: str, duration_s: float = 0.0, **kw: float) -> Step:
@@ -122,13 +171,23 @@ PLANS: dict[str, Plan] = {p.name: p for p in (
     Plan("emergency", "ops/emergency during 20 % navdata loss + navdata garbage",
          (_fault(0, "navdata-loss", 6.0, probability=0.2), _fault(0, "garbage-navdata", 6.0, rate_hz=50.0),
           Step(2.0, "emergency")), 6.0, 2.0, expect="emergency", detectors=("navdata-emergency",), detect_from_s=2.0),
+    *(_kill_plan(s) for s in ("link", "fusion", "control")),
+    _kill_plan("vision", True, ("fusion-vision-lost",)),
+    _kill_plan("mapper", True),
+    *(_stop_plan(s) for s in ("link", "fusion", "control")),
+    _stop_plan("vision", True, ("fusion-vision-lost",)),
 )}  # fmt: skip
 FAULT_NAMES = tuple(PLANS)
 
 
+def default_faults(mode: str) -> tuple[str, ...]:
+    """Every fault that applies in `mode` (the vision service's rows need the vision service)."""
+    return tuple(n for n, p in PLANS.items() if mode == "vision" or not p.vision_only)
+
+
 @dataclass(frozen=True)
 class FaultOptions:
-    faults: tuple[str, ...] = FAULT_NAMES
+    faults: tuple[str, ...] = default_faults("oracle")
     mode: str = "oracle"
     seed: int = 0
     scene: str = "college-room"
@@ -141,6 +200,9 @@ class FaultOptions:
             raise ValueError(f"unknown fault(s) {', '.join(bad)}; known: {', '.join(FAULT_NAMES)}")
         if self.mode not in MODES:
             raise ValueError(f"mode {self.mode!r} must be one of {', '.join(MODES)}")
+        need_vision = [f for f in self.faults if PLANS[f].vision_only]
+        if need_vision and self.mode != "vision":
+            raise ValueError(f"fault(s) {', '.join(need_vision)} signal the vision service: use --mode vision")
         if not 0.1 <= self.observe_scale <= 10.0:
             raise ValueError(f"observe_scale {self.observe_scale} must be in [0.1, 10]")
 
@@ -167,6 +229,9 @@ class FaultRow:
     unmatched_pcmds: int = 0  # of those, how many match no control/command the evaluation saw on the bus
     lost: dict[str, int] = field(default_factory=dict)
     services_alive: bool = True
+    back_s: float = math.nan  # [s] process faults: the kill / SIGCONT → the service's liveliness token back
+    restarts: int = -1  # process faults: how often the supervisor (or the tracker, for the mapper) restarted it
+    supervisor: str = ""  # process faults: what the supervisor did
 
 
 @dataclass
@@ -201,52 +266,175 @@ class _Streams:
         return out
 
 
+def _services(plan: Plan, opts: FaultOptions, address: str, fault_log: Path, work: Path) -> list[tuple[str, list[str]]]:
+    """(service, dronestab arguments) of the stack, in start order."""
+    video = plan.video or opts.mode == "vision"
+    sim = ["sim", "--scene", opts.scene, "--address", address, "--seed", str(opts.seed), "--fault-log", str(fault_log)]
+    sim += ["--oracle-vision"] if opts.mode == "oracle" else []
+    sim += [] if video else ["--no-video"]
+    link = ["link", "--drone", address, "--navdata-mode", "full"] + ([] if video else ["--no-video"])
+    control = ["control", *plan.control_args]
+    if plan.process:  # as `dronestab up` runs it: a restarted control resumes the hold from the note
+        control += ["--resume-file", str(work / f"{plan.name}.control-resume.json")]
+    out = [("sim", sim), ("link", link), ("fusion", ["fusion"]), ("control", control)]
+    return out + ([("vision", ["vision"])] if opts.mode == "vision" else [])
+
+
 def run_fault(plan: Plan, opts: FaultOptions, work: Path, say: Any = print) -> FaultRow:
-    """One fault experiment on a fresh stack."""
+    """One fault experiment on a fresh stack (under the supervisor for a process fault)."""
     work.mkdir(parents=True, exist_ok=True)
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     address = f"127.0.0.{60 + (opts.seed * 13 + FAULT_NAMES.index(plan.name)) % 190}"
     log = work / f"{plan.name}.log"
     log.write_bytes(b"")
     fault_log = work / f"{plan.name}.faults.jsonl"
-    video = plan.video or opts.mode == "vision"
-    procs = []
+    services = _services(plan, opts, address, fault_log, work)
     row = FaultRow(plan.name, injected=plan.what)
-    with open_router((endpoint,)):
-        sim = [
-            "sim",
-            "--scene",
-            opts.scene,
-            "--address",
-            address,
-            "--seed",
-            str(opts.seed),
-            "--fault-log",
-            str(fault_log),
-        ]
-        sim += ["--oracle-vision"] if opts.mode == "oracle" else []
-        sim += [] if video else ["--no-video"]
-        procs.append(_spawn(sim, endpoint, log))
-        procs.append(_spawn(["link", "--drone", address, "--navdata-mode", "full"] + ([] if video else ["--no-video"]),
-                            endpoint, log))  # fmt: skip
-        procs.append(_spawn(["fusion"], endpoint, log))
-        procs.append(_spawn(["control", *plan.control_args], endpoint, log))
-        if opts.mode == "vision":
-            procs.append(_spawn(["vision"], endpoint, log))
-        bus = Bus.open(BusOptions(connect=(endpoint,)), "ardrone", "eval", wait_s=10.0)
-        try:
-            commands = _fly(plan, opts, bus, row, say)
-            row.services_alive = all(p.poll() is None for p in procs)
-        finally:
-            bus.close()
-            _stop(procs)
-    _read_fault_log(fault_log, row, commands if plan.name == "wifi-cut" else None)
+    if plan.process:
+        with _Supervised(services, endpoint, work / f"{plan.name}-run", log) as stack:
+            bus = Bus.open(BusOptions(connect=(endpoint,)), "ardrone", "eval", wait_s=10.0)
+            watch = bus.session.liveliness().declare_subscriber(topics.alive_key("ardrone", "*"), stack.on_token)
+            try:
+                commands = _fly(plan, opts, bus, row, say, stack)
+                row.services_alive = stack.all_running()
+                stack.report(plan.service, row)
+            finally:
+                stack.resume_stopped()
+                watch.undeclare()
+                bus.close()
+    else:
+        procs = []
+        with open_router((endpoint,)):
+            for _, args in services:
+                procs.append(_spawn(args, endpoint, log))
+            bus = Bus.open(BusOptions(connect=(endpoint,)), "ardrone", "eval", wait_s=10.0)
+            try:
+                commands = _fly(plan, opts, bus, row, say)
+                row.services_alive = all(p.poll() is None for p in procs)
+            finally:
+                bus.close()
+                _stop(procs)
+    _read_fault_log(fault_log, row, commands)
     _count_bad_logs(log, row)
     _judge(plan, row)
     return row
 
 
-def _fly(plan: Plan, opts: FaultOptions, bus: Bus, row: FaultRow, say: Any) -> _Commands | None:
+@dataclass(frozen=True)
+class _Token:
+    t_ns: int  # bus clock at receipt
+    service: str
+    alive: bool  # PUT (declared) or DELETE (gone)
+
+
+class _Supervised:
+    """The stack under the supervisor on a thread of this process, as `dronestab up` runs it: the pids to signal,
+    the restarts it made, the liveliness tokens seen (fed by the eval's bus), the signals sent."""
+
+    def __init__(self, services: list[tuple[str, list[str]]], endpoint: str, run_dir: Path, log: Path) -> None:
+        self._out = log.open("a")
+        specs = [ServiceSpec(name, dronestab_argv(*args)) for name, args in services]
+        self.sup = Supervisor(specs, router_listen=(endpoint,), connect=(endpoint,), drone_id="ardrone",
+                              run_dir=run_dir, out=self._out)  # fmt: skip
+        self._thread = threading.Thread(target=self.sup.run, name="faults-supervisor", daemon=True)
+        self.tokens: list[_Token] = []
+        self._lock = threading.Lock()
+        self.signalled_ns: dict[str, int] = {}  # kill | stop | cont → bus clock when sent
+        self._stopped: dict[str, int] = {}  # service → pid held by SIGSTOP
+        self._starts: dict[str, int] = {}
+
+    def __enter__(self) -> _Supervised:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.resume_stopped()
+        self.sup.stop_requested.set()
+        self._thread.join(timeout=90.0)
+        self._out.close()
+
+    def on_token(self, sample: zenoh.Sample) -> None:  # a Zenoh callback thread
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._lock:
+            self.tokens.append(_Token(time.time_ns(), name, sample.kind == zenoh.SampleKind.PUT))
+
+    def token_events(self) -> list[_Token]:
+        with self._lock:
+            return list(self.tokens)
+
+    def _child(self, service: str) -> Any:
+        return next((c for c in self.sup.children if c.spec.name == service), None)
+
+    def pid(self, service: str) -> int | None:
+        """The running process of `service` (the mapper: the child of the vision tracker's process)."""
+        if service == "mapper":
+            parent = self.pid("vision")
+            return None if parent is None else _child_pid(parent, "mapper")
+        child = self._child(service)
+        proc = None if child is None else child.proc
+        return proc.pid if proc is not None and proc.poll() is None else None
+
+    def signal(self, service: str, action: str) -> str:
+        """Send SIGKILL (kill), SIGSTOP (stop) or SIGCONT (cont) to `service`; '' or why it could not."""
+        child = self._child(service)
+        if child is not None and service not in self._starts:
+            self._starts[service] = child.starts
+        pid = self._stopped.pop(service, None) if action == "cont" else self.pid(service)
+        if pid is None:
+            return f"{action} {service}: no running process"
+        sig = {"kill": signal.SIGKILL, "stop": signal.SIGSTOP, "cont": signal.SIGCONT}[action]
+        try:
+            os.kill(pid, sig)
+        except OSError as exc:
+            return f"{action} {service} (pid {pid}): {exc}"
+        self.signalled_ns[action] = time.time_ns()
+        if action == "stop":
+            self._stopped[service] = pid
+        return ""
+
+    def resume_stopped(self) -> None:
+        for service in list(self._stopped):
+            self.signal(service, "cont")
+
+    def all_running(self) -> bool:
+        return all(c.proc is not None and c.proc.poll() is None and not c.failed for c in self.sup.children)
+
+    def report(self, service: str, row: FaultRow) -> None:
+        """The supervisor's part: restarts of `service` since the fault, and what it logged about it."""
+        child = self._child(service)
+        if child is not None:
+            row.restarts = child.starts - self._starts.get(service, child.starts)
+        elif self.signalled_ns:  # the mapper: restarted by the tracker, seen as its token coming back
+            t0 = min(self.signalled_ns.values())
+            row.restarts = sum(1 for t in self.token_events() if t.service == service and t.alive and t.t_ns >= t0)
+        text = (self.sup.run_dir / "run.log").read_text(errors="replace") if self.sup.run_dir.exists() else ""
+        hung = text.count(f"] {service} lost its liveliness token while its process runs")
+        said = []
+        if child is not None:
+            said.append(f"restarted it {row.restarts}x" if row.restarts else "did not restart it")
+        else:
+            said.append(f"the tracker restarted it {row.restarts}x")
+        if hung and not row.restarts:  # a killed one's token may vanish a moment before its exit is seen
+            said.append(f"logged {hung}x that its token vanished while its process runs (left it running)")
+        row.supervisor = "; ".join(said)
+
+
+def _child_pid(parent: int, word: str) -> int | None:
+    """A live child process of `parent` with `word` in its command line (Linux /proc), or None."""
+    for d in Path("/proc").glob("[0-9]*"):
+        try:
+            stat = (d / "stat").read_text()
+            cmdline = (d / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if int(stat[stat.rfind(")") + 2 :].split()[1]) == parent and word.encode() in cmdline:
+            return int(d.name)
+    return None
+
+
+def _fly(
+    plan: Plan, opts: FaultOptions, bus: Bus, row: FaultRow, say: Any, stack: _Supervised | None = None
+) -> _Commands | None:
     """Fly the experiment and measure what the bus shows; returns the motion commands published (for the stale
     check against the simulator's PCMD log), None when it did not get that far."""
     for service in ["sim", "link", "fusion", "control"] + (["vision"] if opts.mode == "vision" else []):
@@ -291,7 +479,7 @@ def _fly(plan: Plan, opts: FaultOptions, bus: Bus, row: FaultRow, say: Any) -> _
     t0_ns = time.time_ns()
     row.injected_at_s = opts.settle_s
     say(f"  [{plan.name}] injecting: {plan.what}")
-    garbage_threads = _play(plan, bus, opts.seed, t0_ns, row)
+    garbage_threads = _play(plan, bus, opts.seed, t0_ns, row, stack)
     t_end_ns = t0_ns + int((plan.window_s + plan.observe_s * opts.observe_scale) * 1e9)
     time.sleep(max(0.0, (t_end_ns - time.time_ns()) / 1e9))
     for th in garbage_threads:
@@ -304,17 +492,30 @@ def _fly(plan: Plan, opts: FaultOptions, bus: Bus, row: FaultRow, say: Any) -> _
     data = streams.drain()
     drained_ns = time.time_ns()
     bus.request("land", OpsRequest(verb="land", timeout_s=10.0), timeout_s=11.0)
+    if stack is not None:
+        data["tokens"] = [t for t in stack.token_events() if t.service == plan.service]
+        t0_ns = stack.signalled_ns.get(plan.process, t0_ns)  # the signal itself, a moment after the plan's t0
+        if "cont" in stack.signalled_ns:
+            data["cont_ns"] = [stack.signalled_ns["cont"]]
     _measure(plan, row, data, hold_xy, t0_ns, base_link, base_rate)
     table = [(c.t_sample_ns, tuple(_f32(v) for v in p[1:])) for c in data["command"] if (p := command_to_pcmd(c))]
-    return _Commands(table, t0_ns + int(plan.window_s * 1e9), drained_ns)
+    return _Commands(table, t0_ns + int(plan.window_s * 1e9), drained_ns, t0_ns)
 
 
-def _play(plan: Plan, bus: Bus, seed: int, t0_ns: int, row: FaultRow) -> list[threading.Thread]:
+def _play(
+    plan: Plan, bus: Bus, seed: int, t0_ns: int, row: FaultRow, stack: _Supervised | None = None
+) -> list[threading.Thread]:
     threads = []
     for step in sorted(plan.steps, key=lambda s: s.t_s):
         wait = (t0_ns + step.t_s * 1e9 - time.time_ns()) / 1e9
         if wait > 0:
             time.sleep(wait)
+        if step.action in ("kill", "stop", "cont"):
+            if stack is None:
+                raise ValueError(f"{plan.name}: a process fault needs the supervised stack")
+            if why := stack.signal(step.service, step.action):
+                row.message = why
+            continue
         if step.action == "fault":
             req = OpsRequest(verb="fault", fault=step.fault, duration_s=step.duration_s, probability=step.probability,
                              rate_hz=step.rate_hz, battery_pct=step.battery_pct, timeout_s=2.0)  # fmt: skip
@@ -381,6 +582,8 @@ def _measure(
         "control-land": lambda: _first(status, t0_ns, lambda s: s.mode == "land"),
         "control-geofence": lambda: _first(status, t0_ns, lambda s: s.mode == "geofence"),
         "navdata-emergency": lambda: _first(nav, t0_ns, lambda n: n.emergency, lambda n: n.t_pub_ns),
+        "token-gone": lambda: _first(d.get("tokens", []), t0_ns, lambda t: not t.alive, lambda t: t.t_ns),
+        "link-ttl-hover": lambda: _first(link, t0_ns, lambda s: s.hover_fallbacks > base.hover_fallbacks),
     }
     for name in plan.detectors:
         latency = detectors[name]() - plan.detect_from_s
@@ -406,6 +609,8 @@ def _measure(
         row.recovered_s = (max(bad) - end_ns) / 1e9 if bad else 0.0
         if status and status[-1].t_sample_ns < end_ns:
             row.recovered_s = math.nan
+    if plan.process:
+        row.back_s = _back_s(d.get("tokens", []), t0_ns, d.get("cont_ns", [end_ns])[0])
     if plan.view:
         row.tracking_back_s = _first(pose, end_ns, lambda p: p.quality != "lost", lambda p: p.t_pub_ns)
     if plan.name == "wifi-cut":
@@ -417,6 +622,16 @@ def _measure(
             row.lost[f"link_{key}"] = delta
 
 
+def _back_s(tokens: list[_Token], t_signal_ns: int, t_cont_ns: int) -> float:
+    """[s] A process fault's service back on the bus: its token declared again after it vanished, from the kill
+    (t_cont_ns = t_signal_ns) or the SIGCONT; 0 if the token never vanished, NaN if it never came back."""
+    gone = [t.t_ns for t in tokens if t.t_ns >= t_signal_ns and not t.alive]
+    if not gone:
+        return 0.0
+    back = [t.t_ns for t in tokens if t.t_ns >= gone[0] and t.alive]
+    return max(back[0] - t_cont_ns, 0) / 1e9 if back else math.nan
+
+
 def _f32(x: float) -> float:
     return float(np.float32(x))
 
@@ -426,6 +641,7 @@ class _Commands:
     table: list[tuple[int, tuple[float, ...]]]  # (t_sample ns, roll, pitch, gaz, yaw as the drone decodes them)
     fault_end_ns: int
     until_ns: int  # the commands were collected up to here: later PCMDs cannot be judged
+    t0_ns: int = 0  # the injection
 
 
 def stale_pcmds(
@@ -459,6 +675,7 @@ def _read_fault_log(path: Path, row: FaultRow, commands: _Commands | None) -> No
     if not path.exists():
         return
     arrivals: list[tuple[int, tuple[float, ...]]] = []
+    hovers: list[int] = []  # arrival ns of hover PCMDs (flag 0): the firmware hover asked by control or the link
     lost: dict[str, int] = {}
     for line in path.read_text().splitlines():
         try:
@@ -467,6 +684,8 @@ def _read_fault_log(path: Path, row: FaultRow, commands: _Commands | None) -> No
             continue  # the last line of a killed simulator
         if rec.get("event") == "pcmd" and rec.get("flag", 0) & 1:
             arrivals.append((int(rec["t_ns"]), (rec["roll"], rec["pitch"], rec["gaz"], rec["yaw"])))
+        elif rec.get("event") == "pcmd":
+            hovers.append(int(rec["t_ns"]))
         elif rec.get("event") in ("end", "counters"):
             counters = rec.get("counters", rec)
             lost = {k: int(v) for k, v in counters.items() if k not in ("event", "t_ns") and isinstance(v, int)}
@@ -474,7 +693,11 @@ def _read_fault_log(path: Path, row: FaultRow, commands: _Commands | None) -> No
                 "garbage_datagrams", "garbage_video_bytes"):  # fmt: skip
         if lost.get(key):
             row.lost[f"sim_{key}"] = lost[key]
-    if commands is not None:
+    if commands is not None and row.fault.startswith(("kill-", "stop-")):
+        first_hover = next((t for t in hovers if t >= commands.t0_ns), None)
+        if first_hover is not None:
+            row.flags["drone-hover-pcmd"] = round((first_hover - commands.t0_ns) / 1e9, 3)
+    if commands is not None and row.fault == "wifi-cut":
         row.pcmds_after, row.stale_commands, row.unmatched_pcmds = stale_pcmds(
             arrivals, commands.table, commands.fault_end_ns, commands.until_ns
         )
@@ -507,8 +730,11 @@ def _judge(plan: Plan, row: FaultRow) -> None:
         why.append("not detected")
     if not row.services_alive:
         why.append("a service died")
-    if plan.expect == "hold" and not (math.isfinite(row.recovered_s) and row.recovered_s <= RESTORE_S):
-        why.append(f"hold not resumed within {RESTORE_S:.0f} s")
+    restore_s = RESTORE_S + (row.back_s if plan.process and math.isfinite(row.back_s) else 0.0)
+    if plan.expect == "hold" and not (math.isfinite(row.recovered_s) and row.recovered_s <= restore_s):
+        why.append(f"hold not resumed within {restore_s:.1f} s")
+    if plan.process:
+        why += _judge_process(plan, row)
     if plan.view and not row.tracking_back_s <= TRACKING_BACK_S:
         why.append(f"tracking back {row.tracking_back_s:.2f} s > {TRACKING_BACK_S:.0f} s")
     if plan.name == "wifi-cut":
@@ -522,6 +748,25 @@ def _judge(plan: Plan, row: FaultRow) -> None:
         why.append("no emergency")
     row.ok = not why
     row.message = "; ".join(why) if why else "ok"
+
+
+def _judge_process(plan: Plan, row: FaultRow) -> list[str]:
+    """The issue's criteria for a kill (back within RESTART_S) or a stop (seen within the lease, the drone told to
+    hover, not restarted, back after SIGCONT)."""
+    why = []
+    if not math.isfinite(row.back_s):
+        why.append(f"{plan.service} never came back on the bus")
+    elif plan.process == "kill" and row.back_s > RESTART_S:
+        why.append(f"restart took {row.back_s:.2f} s > {RESTART_S:.0f} s")
+    if plan.process == "stop":
+        gone = row.flags.get("token-gone", math.nan)
+        if not gone <= LEASE_S + DETECT_SLACK_S:
+            why.append(f"the hang was not seen within the lease ({gone:.2f} s > {LEASE_S + DETECT_SLACK_S:.1f} s)")
+        if "control-hover" not in row.flags and "drone-hover-pcmd" not in row.flags:
+            why.append("control never fell back to hover")
+        if row.restarts > 0:
+            why.append(f"the stopped {plan.service} was restarted {row.restarts}x")
+    return why
 
 
 def format_table(rows: list[FaultRow], mode: str, scene: str) -> str:
@@ -539,6 +784,10 @@ def format_table(rows: list[FaultRow], mode: str, scene: str) -> str:
         if math.isfinite(r.reconnect_s):
             extra.append(f"reconnect {r.reconnect_s:.2f} s, {r.stale_commands} stale of {r.pcmds_after} PCMDs"
                          + (f" ({r.unmatched_pcmds} unmatched)" if r.unmatched_pcmds else ""))  # fmt: skip
+        if r.fault.startswith(("kill-", "stop-")):
+            if "drone-hover-pcmd" in r.flags:
+                extra.append(f"hover PCMD at the drone {r.flags['drone-hover-pcmd']:.2f} s")
+            extra.append(f"back on the bus {num(r.back_s, ' s')}; supervisor {r.supervisor or '-'}")
         lost = ", ".join(f"{k} {v}" for k, v in r.lost.items())
         did = r.drone_did + (f" [{'; '.join(extra)}]" if extra else "") + ("" if r.ok else f"  FAILED: {r.message}")
         nums = f"{num(r.worst_m):>8} {num(r.baseline_worst_m):>7} {num(r.recovered_s):>8}"
@@ -565,5 +814,6 @@ def run_eval(opts: FaultOptions, out_json: Path | None, work: Path) -> int:
 
 
 def main_args(args: Any) -> int:
-    opts = FaultOptions(faults=tuple(args.fault or FAULT_NAMES), mode=args.mode, seed=args.seed, scene=args.scene)
+    faults = tuple(args.fault or default_faults(args.mode))
+    opts = FaultOptions(faults=faults, mode=args.mode, seed=args.seed, scene=args.scene)
     return run_eval(opts, args.json, args.work)

@@ -1,8 +1,9 @@
 """`dronestab eval faults`, short: each test flies one fault experiment on the real stack (simulator on the wire
 protocol, link, fusion, control as processes, the oracle pose) and checks it against ground truth — navdata loss:
 the hold continues; WiFi cut: the link reconnects by itself and no motion command older than 150 ms
-reaches the drone afterwards; garbage on every bus key: every service survives, counts it and the hold goes on.
-About 30 s each: marked slow."""
+reaches the drone afterwards; garbage on every bus key: every service survives, counts it and the hold goes on;
+fusion killed (under the supervisor): restarted within 2 s, the hold resumes; fusion stopped 3 s: control hovers
+within ~1.5 s, the supervisor leaves it running, the hold resumes after SIGCONT. About 30 s each: marked slow."""
 
 from __future__ import annotations
 
@@ -53,3 +54,24 @@ def test_garbage_on_every_bus_key_no_service_dies(tmp_path) -> None:
     assert row.lost.get("link_commands_rejected", 0) > 0  # counted in link/status
     assert row.lost.get("bus_bad_kinds_logged", 0) >= 4  # logged (once per topic and kind) by the services
     assert row.ok, row.message
+
+
+def test_sigkill_of_fusion_restarted_within_2s_and_the_hold_resumes(tmp_path) -> None:
+    row = run_fault(PLANS["kill-fusion"], QUICK, tmp_path)
+    assert row.services_alive, row.message
+    assert row.restarts == 1 and "restarted it 1x" in row.supervisor, row  # by the supervisor
+    assert row.flags.get("token-gone", math.inf) <= 1.5, row  # the bus saw it die
+    assert row.back_s <= 2.0, row  # its new process's token
+    assert "control-hover" in row.flags and "fusion state" in row.drone_did, row  # control hovered on the old state
+    assert row.recovered_s <= row.back_s + 2.0, row  # and flew its hold again on the new fusion's states
+    assert row.worst_m <= 0.10, row
+
+
+def test_sigstop_of_fusion_control_hovers_and_resumes_after_sigcont(tmp_path) -> None:
+    row = run_fault(PLANS["stop-fusion"], QUICK, tmp_path)
+    assert row.services_alive, row.message
+    assert row.flags.get("control-hover", math.inf) <= 1.5, row  # the stale-state rule, within ~1.5 s
+    assert "hold: hovering (fusion state)" in row.drone_did, row
+    assert row.flags.get("token-gone", math.inf) <= 1.5, row  # hung: its token vanished after the lease
+    assert row.restarts == 0 and "did not restart it" in row.supervisor, row  # merely stopped: left running
+    assert math.isfinite(row.back_s) and row.recovered_s <= row.back_s + 2.0, row  # the hold again after SIGCONT
