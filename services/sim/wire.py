@@ -41,8 +41,9 @@ at that same t. The
 navdata thread calls `state_bits` and `option`, the AT thread the `on_*` methods, the video thread `frame`,
 and any thread may call `advance` through `DroneWireServer.locked()` / `state`. `frame` holds the lock too:
 a renderer that takes r seconds delays the navdata and AT threads by up to r (encoding is outside the lock).
-The record lists (`received`, `commands`, `applied`, `navdata_triggers`) are append-only; copy them
-(`list(server.received)`) before iterating while running.
+The records (`received`, `commands`, `applied`, `navdata_triggers`) are bounded deques of the newest
+`RECORD_MAX` entries (a long flight must not grow the simulator: the 30-minute soak measured +37 % with lists);
+copy them (`list(server.received)`) before iterating while running.
 """
 
 from __future__ import annotations
@@ -74,6 +75,7 @@ from services.link.navdata import ArdroneState, OptionTag
 from services.sim.faults import WireFaults
 
 logger = logging.getLogger(__name__)
+RECORD_MAX = 20_000  # entries kept per record (~10 min of AT traffic; a few MB)
 
 # --- network ---------------------------------------------------------------------------------------------------
 DEFAULT_ADDRESS: Final = "127.0.0.1"
@@ -741,10 +743,10 @@ class DroneEndpoint:
             "video:bitrate": str(video_bit_rate // 1000),
             **(default_config or {}),
         }
-        # Records for tests (append-only while running).
-        self.received: list[tuple[float, bytes]] = []  # (clock() when applied, raw AT datagram)
-        self.commands: list[at.AtCommand] = []  # every parsed AT command, accepted or not
-        self.applied: list[at.AtCommand] = []  # the commands whose sequence number was accepted
+        # Records for tests and the fault log (the newest RECORD_MAX of each).
+        self.received: deque[tuple[float, bytes]] = deque(maxlen=RECORD_MAX)  # (clock() when applied, AT datagram)
+        self.commands: deque[at.AtCommand] = deque(maxlen=RECORD_MAX)  # every parsed AT command, accepted or not
+        self.applied: deque[at.AtCommand] = deque(maxlen=RECORD_MAX)  # the commands whose sequence was accepted
         self.malformed_commands = 0  # segments parse_at_datagram skipped, or commands with bad arguments
         self.rejected_datagrams = 0  # datagrams over 1024 bytes (rejected whole)
         self.config: dict[str, str] = {}  # every applied AT*CONFIG key -> value (last wins)
@@ -753,7 +755,7 @@ class DroneEndpoint:
         self.ftrim_count = 0
         self.calib_count = 0
         self.comwdg_count = 0
-        self.navdata_triggers: list[tuple[float, tuple[str, int], bytes]] = []  # (t, client address, datagram)
+        self.navdata_triggers: deque[tuple[float, tuple[str, int], bytes]] = deque(maxlen=RECORD_MAX)  # (t, from, data)
         self.navdata_client: tuple[str, int] | None = None  # where navdata goes (last trigger's source)
         self.config_dump_requests = 0  # AT*CTRL=n,4,0 applied
         self.video_stats = VideoStats()
