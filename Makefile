@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 
-.PHONY: setup run test lint bench clean
+.PHONY: setup run test test-slow lint bench clean
 
 setup: $(VENV)/.installed
 
@@ -24,6 +24,9 @@ lint: setup
 
 test: lint
 	$(BIN)/pytest -q
+
+test-slow: setup
+	$(BIN)/pytest -q -m slow
 
 bench: setup
 	$(BIN)/dronestab bench link --json out/bench/link.json

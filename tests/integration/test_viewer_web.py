@@ -87,6 +87,7 @@ def test_web_viewer_refuses_a_taken_port() -> None:
 
 
 @pytest.mark.integration
+@pytest.mark.slow  # 1-3 min of software-rendered WebGL; timed out once in a clean-clone CI run (see README, Tests)
 def test_web_viewer_shows_the_live_flight_in_headless_chromium(router_endpoint, bus_factory, tmp_path) -> None:
     if not CHROMIUM.exists():
         pytest.skip(f"{CHROMIUM} is absent (Debian's chromium package; .ci/run installs it)")
