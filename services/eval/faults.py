@@ -70,16 +70,14 @@ from schemas import (
 from services.eval.garbage import BusGarbage
 from services.eval.hold import HOLD_POINT_WINDOW_S, _free_port, _spawn, _stop
 from services.link.convert import command_to_pcmd
-from services.ops.mission import hold_here, init_map
+from services.ops.mission import take_off_and_hold
 from services.supervisor.supervisor import ServiceSpec, Supervisor, dronestab_argv
 
 MODES = ("oracle", "vision")
-CLIMB_S = 2.0  # [s] after the take-off reply
 SETTLE_S = 4.0  # [s] hold before the hold point is taken
 STALE_COMMAND_MS = 150.0  # [ms] the link's command timeout: no older motion command may reach the drone
 TRACKING_BACK_S = 1.0  # [s] the issue's limit for the tracker after the view returns
 RESTORE_S = 2.0  # [s] the controller must be back in its loop within this after a fault ends (hold faults)
-TAKEOFF_ATTEMPTS = 3  # take-off asked again while the link reports no navdata yet
 NAVDATA_RATE_DROP = 0.9  # [-] a link/status rate below this fraction of the pre-fault rate flags navdata loss
 RESTART_S = 2.0  # [s] the issue's limit: a killed service is back (its liveliness token) within this
 STOP_S = 3.0  # [s] how long a stop-* row keeps the process stopped (SIGSTOP → SIGCONT)
@@ -437,30 +435,10 @@ def _fly(
 ) -> _Commands | None:
     """Fly the experiment and measure what the bus shows; returns the motion commands published (for the stale
     check against the simulator's PCMD log), None when it did not get that far."""
-    for service in ["sim", "link", "fusion", "control"] + (["vision"] if opts.mode == "vision" else []):
-        if not bus.wait_alive(service, 30.0):
-            row.message = f"{service} never came up"
-            return None
     streams = _Streams.open(bus)
-    first, _ = bus.subscribe_latest("link/navdata", Navdata).wait_newer(0, timeout=20.0)
-    if first is None:
-        row.message = "no navdata reached the bus"
-        return None
-    for _ in range(TAKEOFF_ATTEMPTS):  # on a loaded machine navdata may stall for a moment at start
-        up = bus.request("takeoff", OpsRequest(verb="takeoff", timeout_s=15.0), timeout_s=16.0)
-        if up.ok or "no navdata" not in up.message:
-            break
-        time.sleep(1.0)
-    if not up.ok:
-        row.message = f"takeoff: {up.message}"
-        return None
-    time.sleep(CLIMB_S)
-    if opts.mode == "vision" and not (init := init_map(bus, lambda r: None)).ok:
-        row.message = f"init: {init.message}"
-        return None
-    hold = hold_here(bus, lambda r: None)
-    if not hold.ok:
-        row.message = f"hold: {hold.message}"
+    needed = ["sim", "link", "fusion", "control"] + (["vision"] if opts.mode == "vision" else [])
+    if why := take_off_and_hold(bus, needed, with_map=opts.mode == "vision"):
+        row.message = why
         return None
     time.sleep(opts.settle_s)
     before = streams.drain()

@@ -41,9 +41,9 @@ from typing import Any
 import numpy as np
 
 from dronestab.bus import Bus, BusOptions
-from schemas import ControlStatus, MapUpdate, Navdata, OpsRequest, SimTruth
+from schemas import ControlStatus, MapUpdate, OpsRequest, SimTruth
 from services.eval.hold import HOLD_POINT_WINDOW_S, _free_port
-from services.ops.mission import CLIMB_S, SETTLE_S, hold_here, init_map
+from services.ops.mission import SETTLE_S, take_off_and_hold
 from services.supervisor.supervisor import ServiceSpec, Supervisor, dronestab_argv
 
 MODES = ("vision", "oracle")
@@ -52,7 +52,6 @@ WINDOW_MAX_S = 300.0  # [s] the report's window: 5 minutes, or a sixth of a shor
 WINDOWS_SHORT_RUN = 6  # windows in a run shorter than 30 minutes
 GROWTH_LIMIT = 0.05  # [-] the issue's limit on resident memory growth
 TREND_FLOOR_M = 0.01  # [m] a fitted change over the whole run below this is no trend, whatever its significance
-TAKEOFF_ATTEMPTS = 3  # take-off asked again while the link reports no navdata yet
 BATTERY_MARGIN = 1.6  # [-] the simulated battery lasts this many times the run (VBAT_LOW lands it at 20 %)
 SETUP_S = 300.0  # [s] take-off, map initialisation, settling and landing, counted into the battery's endurance
 ENDURANCE_MAX_S = 7200.0  # [s] the simulator's limit on flight_endurance_s
@@ -354,24 +353,7 @@ class _Stack:
 def _take_off(bus: Bus, opts: SoakOptions) -> str:
     """Take off, initialise the map (vision), hold; '' or why it failed."""
     needed = ["sim", "link", "fusion", "control"] + (["vision"] if opts.mode == "vision" else [])
-    for service in needed:
-        if not bus.wait_alive(service, 60.0):
-            return f"{service} never came up"
-    first, _ = bus.subscribe_latest("link/navdata", Navdata).wait_newer(0, timeout=30.0)
-    if first is None:
-        return "no navdata reached the bus"
-    for _ in range(TAKEOFF_ATTEMPTS):  # on a loaded machine navdata may stall for a moment at start
-        up = bus.request("takeoff", OpsRequest(verb="takeoff", timeout_s=15.0), timeout_s=16.0)
-        if up.ok or "no navdata" not in up.message:
-            break
-        time.sleep(1.0)
-    if not up.ok:
-        return f"takeoff: {up.message}"
-    time.sleep(CLIMB_S)
-    if opts.mode == "vision" and not (init := init_map(bus, lambda r: None)).ok:
-        return f"init: {init.message}"
-    hold = hold_here(bus, lambda r: None)
-    return "" if hold.ok else f"hold: {hold.message}"
+    return take_off_and_hold(bus, needed, with_map=opts.mode == "vision", alive_timeout_s=60.0, navdata_timeout_s=30.0)
 
 
 def run_soak(opts: SoakOptions, work: Path, say: Any = print) -> SoakResult:

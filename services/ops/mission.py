@@ -21,7 +21,7 @@ import contextlib
 import json
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -37,6 +37,7 @@ INIT_RETRY_PAUSE_S = 1.0  # [s] between two init attempts (the drone settles, a 
 INIT_BASELINE_GROWTH_M = 0.10  # [m] after n failed manoeuvres the next flies (n + 1) x this sideways (paper: 10 cm)
 HOLD_RETRY_S = 10.0  # [s] how long a refused hold is asked again after the map initialisation
 VISION_USED_WAIT_S = 5.0  # [s] after the map is made, how long fusion may take to use the visual pose
+TAKEOFF_ATTEMPTS = 3  # take-off asked again while the link reports no navdata yet (a loaded machine at start)
 
 
 @dataclass
@@ -112,6 +113,32 @@ def hold_here(bus: Any, on_reply: Callable[[OpsReply], None], within_s: float = 
         if reply.ok or time.monotonic() > deadline:
             return reply
         time.sleep(0.5)
+
+
+def take_off_and_hold(
+    bus: Any, services: Sequence[str], *, with_map: bool, alive_timeout_s: float = 30.0, navdata_timeout_s: float = 20.0
+) -> str:
+    """The evaluations' start (eval faults, eval soak): every service in `services` alive, navdata on the bus,
+    take-off (asked again while the link has no navdata yet), the climb, the map when `with_map`, hold here.
+    '' or why it failed."""
+    for service in services:
+        if not bus.wait_alive(service, alive_timeout_s):
+            return f"{service} never came up"
+    first, _ = bus.subscribe_latest("link/navdata", Navdata).wait_newer(0, timeout=navdata_timeout_s)
+    if first is None:
+        return "no navdata reached the bus"
+    for _ in range(TAKEOFF_ATTEMPTS):
+        up: OpsReply = bus.request("takeoff", OpsRequest(verb="takeoff", timeout_s=15.0), timeout_s=16.0)
+        if up.ok or "no navdata" not in up.message:
+            break
+        time.sleep(1.0)
+    if not up.ok:
+        return f"takeoff: {up.message}"
+    time.sleep(CLIMB_S)
+    if with_map and not (init := init_map(bus, lambda r: None)).ok:
+        return f"init: {init.message}"
+    hold = hold_here(bus, lambda r: None)
+    return "" if hold.ok else f"hold: {hold.message}"
 
 
 def run_mission(bus: Any, opts: MissionOptions, out: TextIO) -> MissionResult:
