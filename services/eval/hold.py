@@ -96,6 +96,19 @@ class RunResult:
     track: list[tuple[float, float, float]] = field(default_factory=list)  # (t after push [s], x, y)
 
 
+def hold_metrics(t_rel_s: np.ndarray, err_m: np.ndarray, settle_band_m: float) -> dict[str, float]:
+    """The experiment's figures from the horizontal error to the hold point over the window after the push:
+    `error_after_m` (its last sample, the paper's figure), `rms_m`, `max_excursion_m`, and `settle_s` (time after
+    the push until the error stays inside `settle_band_m`)."""
+    outside = np.nonzero(err_m > settle_band_m)[0]
+    return {
+        "error_after_m": float(err_m[-1]),
+        "rms_m": float(np.sqrt(np.mean(err_m**2))),
+        "max_excursion_m": float(err_m.max()),
+        "settle_s": float(t_rel_s[outside[-1]]) if len(outside) else 0.0,
+    }
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -223,14 +236,9 @@ def _fly(opts: HoldOptions, mode: str, seed: int, bus: Bus) -> RunResult:
     t_rel = np.array([(t.t_sample_ns - t_push_ns) / 1e9 for t in window])
     xy = np.array([[t.T_world_body.position.x, t.T_world_body.position.y] for t in window])
     err = np.hypot(xy[:, 0] - hold_point.x, xy[:, 1] - hold_point.y)
-    outside = np.nonzero(err > opts.settle_band_m)[0]
-    settle = float(t_rel[outside[-1]]) if len(outside) else 0.0
     res = RunResult(
         mode, seed, True, "control after the push: " + ", ".join(f"{k} x{v}" for k, v in reasons.most_common(4)),
-        error_after_m=float(err[-1]),
-        rms_m=float(np.sqrt(np.mean(err**2))),
-        max_excursion_m=float(err.max()),
-        settle_s=settle,
+        **hold_metrics(t_rel, err, opts.settle_band_m),
         track=[(float(a), float(b), float(c)) for a, (b, c) in zip(t_rel[::20], xy[::20], strict=True)],
     )  # fmt: skip
     if states:

@@ -34,6 +34,7 @@ from schemas.control_command import ControlCommand
 from schemas.ops import OpsReply, OpsRequest
 from services.control.config import ControlConfig
 from services.control.controller import Controller
+from services.eval.hold import hold_metrics
 from services.fusion.config import FusionConfig
 from services.fusion.core import FusionCore
 from services.fusion.simdata import _navdata
@@ -190,17 +191,13 @@ def run_hold(seed: int, opts: InprocessOptions | None = None, scene: Scene | Non
             return InprocessResult(seed, False, f"stuck in phase {phase} at t = {t:.1f} s")
     e = np.array([v for _, v in errs])
     tr_ = np.array([a for a, _ in errs])
-    outside = np.nonzero(e > o.settle_band_m)[0]
     d = np.array([(a[1] - a[3], a[2] - a[4]) for a in est]) if est else np.zeros((0, 2))
     filt = float(np.sqrt(np.mean(np.sum((d - d.mean(axis=0)) ** 2, axis=1)))) if len(d) else math.nan
     return InprocessResult(
         seed,
         True,
         "",
-        error_after_m=float(e[-1]),
-        rms_m=float(np.sqrt(np.mean(e**2))),
-        max_excursion_m=float(e.max()),
-        settle_s=float(tr_[outside[-1]]) if len(outside) else 0.0,
+        **hold_metrics(tr_, e, o.settle_band_m),
         filter_rms_m=filt,
         err_series=[(float(a), float(b)) for a, b in errs[::20]],
         filter_series=[(a[0], a[1] - a[3], a[2] - a[4]) for a in est],
