@@ -29,7 +29,8 @@ import numpy as np
 import numpy.typing as npt
 
 CHROMIUM: Final = Path("/usr/bin/chromium")
-WINDOW_SIZE_PX: Final = (960, 600)  # [px] width, height of the viewport
+WINDOW_SIZE_PX: Final = (640, 400)  # [px] width, height of the viewport: SwiftShader draws every pixel on the CPU
+# (measured: the rerun viewer showed the live camera after 12 s at 640x400, 55 s at 960x600 on the loaded machine)
 CALL_TIMEOUT_S: Final = 30.0  # [s] longest wait for one reply
 QUIT_TIMEOUT_S: Final = 10.0  # [s]
 
@@ -94,7 +95,8 @@ class HeadlessChromium:
         target = self.call("Target.createTarget", {"url": "about:blank"})["targetId"]
         self._session = self.call("Target.attachToTarget", {"targetId": target, "flatten": True})["sessionId"]
         self.call("Page.enable")
-        self.call("Runtime.enable")
+        # No Runtime.enable: it would stream every console message over the pipe (the rerun viewer logs ~60 debug
+        # lines a second under SwiftShader, ~17 000 in 4 min); Runtime.evaluate works without it.
 
     # --- the protocol -------------------------------------------------------------------------------------------
     def call(self, method: str, params: dict[str, Any] | None = None, timeout_s: float = CALL_TIMEOUT_S) -> Any:

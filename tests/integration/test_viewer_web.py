@@ -1,10 +1,10 @@
 """`dronestab view --web` end to end: the mock link flies the simulator in college-room, the viewer bridge serves
 the rerun web viewer on loopback, and headless Chromium (Debian's, driven over the DevTools pipe) opens it.
 
-Loads: the page is the rerun viewer and, within its first minutes under SwiftShader, shows the drone's front
-camera — found in the screenshot by matching a picture decoded from `link/video` in this test. Updates: after
-that the plot area keeps changing as new navdata arrive. Also the web server listens on 127.0.0.1 only, and the
-argument checks of `--web`.
+Loads: the page is the rerun viewer and, under SwiftShader (~10-20 s at 640x400), shows the drone's front camera —
+found in the screenshot by matching a picture decoded from `link/video` in this test. Updates: after that the time
+panel's current time moves on as new data arrive (in live mode the viewer follows the newest sample). Also the web
+server listens on 127.0.0.1 only, and the argument checks of `--web`.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from tests.conftest import free_port
 from tests.integration.conftest import service_processes, wait_until
 from tests.integration.headless_chromium import CHROMIUM, HeadlessChromium
 
-VIDEO_TIMEOUT_S = 180.0  # [s] software-rendered viewer on a shared 2-core machine: measured ~25-75 s
+VIDEO_TIMEOUT_S = 120.0  # [s] software-rendered viewer on a shared 2-core machine: measured 12 s at 640x400
 UPDATE_TIMEOUT_S = 60.0  # [s]
 MATCH_MIN = 0.7  # normalised cross-correlation of the camera picture found in the page
 SCALES = np.linspace(0.2, 1.0, 33)  # the camera panel's size relative to 640x360, searched
@@ -47,11 +47,11 @@ def camera_match(page_bgr: npt.NDArray[np.uint8], picture_grey: npt.NDArray[np.u
     return best
 
 
-def plot_area(page: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
-    """The time-series column of the default blueprint (right of the 3D and camera views), below the top bar and
-    the notification toasts."""
+def timeline_area(page: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
+    """The right half of the bottom time panel: the data-density bar and the current time (`22:00:53.861552Z`),
+    which in live mode follows the newest sample time, so it changes only when new data reach the page."""
     h, w = page.shape[:2]
-    return page[int(0.2 * h) : int(0.9 * h), int(0.62 * w) :]
+    return page[int(0.9 * h) :, int(0.45 * w) :]
 
 
 def listening_addresses(port: int) -> set[str]:
@@ -87,7 +87,6 @@ def test_web_viewer_refuses_a_taken_port() -> None:
 
 
 @pytest.mark.integration
-@pytest.mark.slow  # 1-3 min of software-rendered WebGL; timed out once in a clean-clone CI run (see README, Tests)
 def test_web_viewer_shows_the_live_flight_in_headless_chromium(router_endpoint, bus_factory, tmp_path) -> None:
     if not CHROMIUM.exists():
         pytest.skip(f"{CHROMIUM} is absent (Debian's chromium package; .ci/run installs it)")
@@ -143,13 +142,13 @@ def test_web_viewer_shows_the_live_flight_in_headless_chromium(router_endpoint, 
             loaded = cv2.imread(str(tmp_path / "loaded.png"))
             assert float(loaded.std()) > 20, "the page is blank"
 
-            def plots_moved() -> bool:
+            def time_moved() -> bool:
                 page = browser.screenshot()
                 cv2.imwrite(str(tmp_path / "later.png"), page)
-                diff = np.abs(plot_area(page).astype(np.int16) - plot_area(loaded).astype(np.int16))
-                return bool((diff.max(axis=2) > 40).mean() > 0.002)
+                diff = np.abs(timeline_area(page).astype(np.int16) - timeline_area(loaded).astype(np.int16))
+                return bool((diff.max(axis=2) > 40).mean() > 0.005)
 
             t0 = time.monotonic()
-            wait_until(plots_moved, UPDATE_TIMEOUT_S, f"the plots to move with new data ({tmp_path})", 1.0)
-            print(f"camera match {scores[-1]:.2f} after {len(scores)} screenshots; plots moved in "
+            wait_until(time_moved, UPDATE_TIMEOUT_S, f"the viewer's time to move with new data ({tmp_path})", 1.0)
+            print(f"camera match {scores[-1]:.2f} after {len(scores)} screenshots; time moved in "
                   f"{time.monotonic() - t0:.1f} s; screenshots in {tmp_path}")  # fmt: skip
