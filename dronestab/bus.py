@@ -21,7 +21,9 @@ import collections
 import contextlib
 import json
 import logging
+import os
 import re
+import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -39,6 +41,7 @@ from schemas import codec, topics
 from schemas.base import Message, now_ns
 from schemas.ops import OpsReply, OpsRequest
 
+HOST = socket.gethostname()  # in the publisher graph's tokens (`bus list`)
 log = logging.getLogger(__name__)
 
 M = TypeVar("M", bound=Message)
@@ -235,6 +238,7 @@ class Bus:
         self._owns_session = owns_session  # False for a `sibling`: close() leaves the shared session open
         self.stats = BusStats()
         self._closables: list[object] = []
+        self._closed = False
         self._token = session.liveliness().declare_token(topics.alive_key(drone_id, service))
         self._ops_pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix=f"{service}-ops")
 
@@ -292,6 +296,8 @@ class Bus:
             express=express,
         )
         self._closables.append(pub)
+        graph = topics.graph_key(self.drone_id, self.service, HOST, os.getpid(), msg_type.__name__, topic)
+        self._closables.append(self.session.liveliness().declare_token(graph))
         return TypedPublisher(pub, msg_type)
 
     # --- subscribe -----------------------------------------------------------------------------------------
@@ -405,6 +411,16 @@ class Bus:
                 break
         return names
 
+    def publishers(self, timeout_s: float = 1.0) -> list[topics.PublisherToken]:
+        """Every typed publisher of this drone on the bus now (the graph's liveliness tokens), sorted."""
+        found: set[topics.PublisherToken] = set()
+        for reply in self.session.liveliness().get(topics.graph_query(self.drone_id), timeout=timeout_s):
+            if reply.ok is not None:
+                tok = topics.parse_graph_key(self.drone_id, str(reply.ok.key_expr))
+                if tok is not None:
+                    found.add(tok)
+        return sorted(found, key=lambda t: (t.topic, t.service, t.host, t.pid))
+
     def wait_alive(self, service: str, timeout_s: float) -> bool:
         """Wait (on liveliness events, not sleeps) until `service` is alive; False on timeout."""
         ev = threading.Event()
@@ -421,6 +437,10 @@ class Bus:
             sub.undeclare()
 
     def close(self) -> None:
+        """Undeclare everything and close the session (if owned); a second call does nothing."""
+        if self._closed:
+            return
+        self._closed = True
         self._ops_pool.shutdown(wait=False, cancel_futures=True)
         for c in reversed(self._closables):
             with contextlib.suppress(Exception):  # already gone with the session

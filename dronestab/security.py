@@ -27,8 +27,9 @@ Every authenticated role may subscribe to `dronestab/**` (read everything: viewe
 because they appear in no publish/ops column), watch and query liveliness, and receive replies to the queries it was
 allowed to send. Everything else is denied: a put on `control/command` from anyone but `control` never leaves the
 router, a query to `ops/*` from a viewer is dropped (its `request` times out with "no service answered"), a
-queryable or liveliness token declared under another role's name is refused. A process without a certificate signed
-by the CA cannot finish the TLS handshake, and the router accepts no protocol but TLS.
+queryable or liveliness token declared under another role's name is refused, and so is a publisher-graph token
+(`graph/<service>/…/<topic>`, what `bus list` reads) for a topic the role may not publish. A process without a
+certificate signed by the CA cannot finish the TLS handshake, and the router accepts no protocol but TLS.
 
 Consequences, on purpose: `dronestab teleop`'s direct stick commands (a put on control/command) are refused on the
 secure bus (its ops requests work); `dronestab replay` and the mock link's simulator topics (sim/truth, ops/push)
@@ -155,7 +156,7 @@ def access_control(grants: dict[str, Grant] | None = None) -> dict[str, Any]:
     validate_grants(grants)
     everything = [f"{topics.PREFIX}/**"]
     ops_all = [f"{topics.PREFIX}/*/ops/*"]
-    alive_all = [f"{topics.PREFIX}/*/alive/*"]
+    alive_all = [f"{topics.PREFIX}/*/alive/*", f"{topics.PREFIX}/*/{topics.GRAPH}/**"]  # + the publisher graph
     rules: list[dict[str, Any]] = [
         _rule("read", ["declare_subscriber"], everything, ["ingress", "egress"]),
         _rule("deliver", ["put", "delete"], everything, ["egress"]),
@@ -184,6 +185,10 @@ def access_control(grants: dict[str, Grant] | None = None) -> dict[str, Any]:
             rules.append(_rule(f"{role}-alive", ["liveliness_token"], _keys(tuple(f"alive/{a}" for a in g.alive)),
                                ["ingress"]))  # fmt: skip
             mine.append(f"{role}-alive")
+        if g.alive and g.publish:  # publisher-graph tokens: under its own names, for the topics it may publish only
+            graph = tuple(f"{topics.GRAPH}/{a}/*/*/*/{t}" for a in g.alive for t in g.publish)
+            rules.append(_rule(f"{role}-graph", ["liveliness_token"], _keys(graph), ["ingress"]))
+            mine.append(f"{role}-graph")
         if mine:
             policies.append({"id": role, "rules": mine, "subjects": [role]})
     subjects = [{"id": "authenticated", "cert_common_names": list(ROLES)}]

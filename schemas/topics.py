@@ -7,6 +7,7 @@ strictly and `bus list`/`schemas export` know every message.
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 from typing import Final, get_args
 
 from schemas.base import Message
@@ -81,3 +82,43 @@ def ops_key(drone_id: str, verb: str) -> str:
 def alive_key(drone_id: str, service: str) -> str:
     """Key of a service's liveliness token."""
     return key(drone_id, f"alive/{service}")
+
+
+# The publisher graph (what rmw_zenoh does for ROS 2, simplified): every typed publisher holds a liveliness token
+# `dronestab/<id>/graph/<service>/<host>/<pid>/<Type>/<topic>`, so `bus list` names who publishes a key, on which
+# host and with which type, from the bus itself; the token vanishes with the publisher's session (lease).
+GRAPH: Final = "graph"
+_CHUNK_BAD = re.compile(r"[^A-Za-z0-9_.-]")
+
+
+@dataclass(frozen=True)
+class PublisherToken:
+    """One declared publisher, read back from its graph key."""
+
+    service: str
+    host: str
+    pid: int
+    type_name: str
+    topic: str  # relative key, e.g. link/navdata
+
+
+def graph_key(drone_id: str, service: str, host: str, pid: int, type_name: str, topic: str) -> str:
+    """Key of the liveliness token of one publisher (the host name made a valid key chunk)."""
+    return key(drone_id, f"{GRAPH}/{service}/{_CHUNK_BAD.sub('_', host) or '_'}/{pid}/{type_name}/{topic}")
+
+
+def graph_query(drone_id: str) -> str:
+    """Key expression matching every publisher token of one drone."""
+    return key(drone_id, f"{GRAPH}/**")
+
+
+def parse_graph_key(drone_id: str, full_key: str) -> PublisherToken | None:
+    """The publisher a graph key describes, or None if the key is not one (wrong drone, too few chunks)."""
+    head = key(drone_id, f"{GRAPH}/")
+    if not full_key.startswith(head):
+        return None
+    parts = full_key[len(head) :].split("/")
+    if len(parts) < 5 or not parts[2].isdigit():
+        return None
+    service, host, pid, type_name = parts[:4]
+    return PublisherToken(service, host, int(pid), type_name, "/".join(parts[4:]))

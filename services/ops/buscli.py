@@ -133,6 +133,7 @@ def run_list(bus: Bus, window_s: float, out: TextIO) -> int:
     finally:
         tap.close()
     alive = _others_alive(bus)
+    graph = bus.publishers(timeout_s=1.0)
     now_s = time.monotonic()
     _emit(out, f"drone {bus.drone_id}: {len(meters)} live key(s) in {window_s:.1f} s; "
                f"services alive: {', '.join(alive) or 'none'}")  # fmt: skip
@@ -141,12 +142,11 @@ def run_list(bus: Bus, window_s: float, out: TextIO) -> int:
     rows = [("key", "type", "publisher", "rate Hz", "age ms", "size B", "bad")]
     for key in sorted(meters):
         st = meters[key].stats(now_s)
-        msg_type = topics.TOPICS.get(key)
         rate = f"{st.rate_hz:.1f}" if st.rate_hz is not None else f"{st.count} msg"
         age_ms = f"{st.age_median_s * 1e3:.0f}" if st.age_median_s is not None else "-"
         size = f"{st.bandwidth_bps / st.rate_hz:.0f}" if st.rate_hz else f"{st.bandwidth_bps * st.window_s:.0f}"
-        rows.append((key, msg_type.__name__ if msg_type else "? (not in schemas.topics)",
-                     businfo.publishers_for(key, alive, sources[key]), rate, age_ms, size, str(st.bad)))  # fmt: skip
+        rows.append((key, businfo.type_for(key, graph), businfo.publishers_for(key, graph, sources[key]), rate, age_ms,
+                     size, str(st.bad)))  # fmt: skip
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     for r in rows:
         _emit(
@@ -155,8 +155,10 @@ def run_list(bus: Bus, window_s: float, out: TextIO) -> int:
     silent = [k for k in topics.TOPICS if k not in meters]
     if silent:
         _emit(out, f"silent: {', '.join(silent)}")
-    _emit(out, "publisher: the alive service known to publish the key (the bus carries no publisher identity); "
-               "age: median now - t_sample_ns")  # fmt: skip
+    quiet = sorted({t.topic for t in graph} - set(meters))
+    if quiet:  # declared publishers that sent nothing in the window (e.g. control/command before a hold)
+        _emit(out, "declared, silent: " + "; ".join(f"{k} by {businfo.publishers_for(k, graph)}" for k in quiet))
+    _emit(out, "publisher: service@host from the publisher graph (liveliness tokens); age: median now - t_sample_ns")
     return 0
 
 

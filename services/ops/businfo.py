@@ -14,6 +14,7 @@ own delay the link compensates; transport is `t_recv − t_pub_ns`, the bus alon
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import difflib
 import itertools
@@ -25,7 +26,7 @@ import time
 import types
 import typing
 from collections import deque
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Sequence
 
 import msgspec
 
@@ -36,24 +37,6 @@ DEFAULT_LIST_WINDOW_S = 2.0  # [s] `bus list`: how long to listen before printin
 DEFAULT_HZ_WINDOW_S = 5.0  # [s] `bus hz`: sliding window of the statistics
 DEFAULT_MAX_ITEMS = 16  # lists longer than this are summarised, not printed
 WALL_NS_MIN = 10**15  # [ns] an `*_ns` field above this is a bus-clock time (after 1970-01-12), shown as a time
-
-# Who publishes what (services.*.service publishers, DESIGN.md table): the candidates among the alive services.
-# The bus carries no publisher identity (liveliness tokens and samples have no origin; the router's admin space is
-# closed), so `bus list` names the alive services that are known to publish a key, plus the message's own `source`.
-KNOWN_PUBLISHERS: Mapping[str, tuple[str, ...]] = {
-    topics.LINK_NAVDATA: ("link",),
-    topics.LINK_VIDEO: ("link",),
-    topics.LINK_STATUS: ("link",),
-    topics.VISION_POSE: ("vision", "sim", "link"),  # sim / mock link with --oracle-vision publish a stand-in
-    topics.VISION_KEYFRAME: ("vision",),
-    topics.VISION_MAP: ("mapper",),
-    topics.VISION_STATS: ("vision",),
-    topics.FUSION_STATE: ("fusion",),
-    topics.CONTROL_COMMAND: ("control", "teleop"),
-    topics.CONTROL_STATUS: ("control",),
-    topics.SIM_TRUTH: ("sim", "link"),  # the mock link runs the simulator inside
-}
-SOURCE_PUBLISHERS: Mapping[str, tuple[str, ...]] = {"oracle": ("sim", "link")}  # VisionPose.source "oracle"
 
 
 class BusInfoError(ValueError):
@@ -525,16 +508,23 @@ class AliveTracker:
         return "\n".join(lines)
 
 
-def publishers_for(key: str, alive: Iterable[str], sources: Iterable[str] = ()) -> str:
-    """Who publishes `key`, best guess: the messages' own `source` when it names an alive service (or, for the
-    simulator's `oracle`, the alive simulator), else the first alive service of KNOWN_PUBLISHERS; '?' if none."""
-    alive_set = set(alive)
-    srcs = sorted(set(sources))
-    names: list[str] = []
-    for src in srcs:
-        cands = (src,) if src in alive_set else SOURCE_PUBLISHERS.get(src, ())
-        names += [c for c in cands if c in alive_set][:1]
-    if not names:
-        names = [c for c in KNOWN_PUBLISHERS.get(key, ()) if c in alive_set][:1]
+def publishers_for(key: str, tokens: Iterable[topics.PublisherToken], sources: Iterable[str] = ()) -> str:
+    """Who publishes `key`, from the publisher graph (each typed publisher's liveliness token): `service@host`, a
+    pid when one service runs twice on a host, and the messages' own `source` when they carry one; '?' when no
+    publisher declared itself (a raw Zenoh put, `dronestab replay`)."""
+    mine = [t for t in tokens if t.topic == key]
+    per_name = collections.Counter((t.service, t.host) for t in mine)
+    names = [f"{t.service}@{t.host}" + (f"[{t.pid}]" if per_name[(t.service, t.host)] > 1 else "") for t in mine]
     text = ", ".join(dict.fromkeys(names)) or "?"
+    srcs = sorted(set(sources))
     return text + (f" (source: {', '.join(srcs)})" if srcs else "")
+
+
+def type_for(key: str, tokens: Iterable[topics.PublisherToken]) -> str:
+    """The message type on `key`: the DESIGN table's, with any publisher that declared another type named."""
+    expected = topics.TOPICS.get(key)
+    declared = sorted({t.type_name for t in tokens if t.topic == key})
+    if expected is None:
+        return "/".join(declared) + " (not in schemas.topics)" if declared else "? (not in schemas.topics)"
+    odd = [d for d in declared if d != expected.__name__]
+    return expected.__name__ + (f" (declared: {', '.join(odd)})" if odd else "")

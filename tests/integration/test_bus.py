@@ -156,3 +156,25 @@ def test_publisher_type_is_checked(bus_factory) -> None:
     pub = a.publisher("link/status")
     with pytest.raises(TypeError):
         pub.put(ControlCommand())  # type: ignore[arg-type]
+
+
+def test_publisher_graph_names_who_publishes_and_forgets_a_closed_one(bus_factory) -> None:
+    watcher, link, viewer = bus_factory("tester"), bus_factory("link"), bus_factory("viewer")
+    link.publisher(topics.LINK_NAVDATA)
+    link.publisher(topics.LINK_STATUS)
+
+    def graph() -> set[tuple[str, str, str]]:
+        return {(t.service, t.type_name, t.topic) for t in watcher.publishers(timeout_s=1.0)}
+
+    expected = {("link", "Navdata", "link/navdata"), ("link", "LinkStatus", "link/status")}
+    deadline = time.monotonic() + 10.0
+    while (g := graph()) != expected:  # tokens propagate through the router: poll the query, bounded
+        assert time.monotonic() < deadline, f"publisher graph {g}, expected {expected}"
+    tok = next(t for t in watcher.publishers() if t.topic == "link/navdata")
+    assert tok.pid == os.getpid() and tok.host  # this process (the test opens every session)
+    assert all(t.service != "viewer" for t in watcher.publishers())  # subscribing declares nothing
+    assert viewer.publishers() != []  # any session can read the graph
+    link.close()
+    deadline = time.monotonic() + 10.0
+    while graph():
+        assert time.monotonic() < deadline, "a closed publisher stayed in the graph"

@@ -8,6 +8,7 @@ import os
 import queue
 import re
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -17,7 +18,7 @@ from collections.abc import Callable, Iterator
 import pytest
 
 from dronestab.bus import Bus, BusOptions, open_router
-from schemas import FusionState
+from schemas import FusionState, topics
 from tests.conftest import free_port
 from tests.integration.conftest import service_processes
 
@@ -60,16 +61,17 @@ def test_bus_list_shows_live_keys_with_type_publisher_and_rate(stack: str) -> No
     r = dronestab(stack, "bus", "list", "--window", "2")
     assert r.returncode == 0, r.stderr
     assert "services alive: fusion, link" in r.stdout
+    host = topics.graph_key("x", "s", socket.gethostname(), 1, "T", "t").split("/")[4]  # as the token spells it
     _, typ, pub, rate, age_ms, _, bad = _row(r.stdout, "link/navdata")
-    assert (typ, pub, bad) == ("Navdata", "link", "0")
+    assert (typ, pub, bad) == ("Navdata", f"link@{host}", "0")  # from the link's publisher-graph token
     assert 8.0 < float(rate) < 25.0  # demo mode ≈15 Hz
     assert 30.0 < float(age_ms) < 500.0  # the simulator's 60 ms navdata latency is in t_sample_ns
     _, typ, pub, rate, *_ = _row(r.stdout, "link/video")
-    assert (typ, pub) == ("VideoFrame", "link") and 15.0 < float(rate) < 40.0
+    assert (typ, pub) == ("VideoFrame", f"link@{host}") and 15.0 < float(rate) < 40.0
     _, typ, pub, rate, *_ = _row(r.stdout, "fusion/state")
-    assert (typ, pub) == ("FusionState", "fusion") and float(rate) > 5.0
+    assert (typ, pub) == ("FusionState", f"fusion@{host}") and float(rate) > 5.0
     _, typ, pub, *_ = _row(r.stdout, "sim/truth")
-    assert (typ, pub) == ("SimTruth", "link")  # the mock link runs the simulator
+    assert (typ, pub) == ("SimTruth", f"link@{host}")  # the mock link runs the simulator
     assert re.search(r"^silent: .*control/command", r.stdout, re.M)
 
 

@@ -173,6 +173,28 @@ def test_liveliness_tokens_only_under_ones_own_name(join) -> None:
         fake.undeclare()
 
 
+def test_publisher_graph_tokens_only_for_ones_own_topics(join) -> None:
+    supervisor = join("supervisor")
+    control = join("control")
+    control.publisher(topics.CONTROL_COMMAND)  # allowed: its graph token reaches the others
+    viewer = join("viewer")
+    fake = viewer.session.liveliness().declare_token(
+        topics.graph_key("ardrone", "viewer", "h", 1, "ControlCommand", topics.CONTROL_COMMAND)
+    )
+    posing = viewer.session.liveliness().declare_token(
+        topics.graph_key("ardrone", "control", "h", 2, "ControlCommand", topics.CONTROL_COMMAND)
+    )
+    try:
+        deadline = time.monotonic() + POSITIVE_TIMEOUT_S
+        while not any(t.service == "control" for t in supervisor.publishers()):
+            assert time.monotonic() < deadline, "control's own publisher token never arrived"
+        seen = supervisor.publishers(timeout_s=1.0)
+        assert [(t.service, t.pid) for t in seen if t.topic == topics.CONTROL_COMMAND] == [("control", os.getpid())]
+    finally:
+        fake.undeclare()
+        posing.undeclare()
+
+
 def test_router_command_and_real_link_refuse_a_viewers_command(certs: Path) -> None:
     """`dronestab router --secure` and `dronestab link --secure` as processes, a fake drone on UDP: the viewer's
     stick command never becomes a PCMD on the wire, control's does."""

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from schemas import ControlCommand, FusionState, KeyframeCandidate, Navdata, Vec3, VideoFrame, VisionPose
+from schemas import ControlCommand, FusionState, KeyframeCandidate, Navdata, Vec3, VideoFrame, VisionPose, topics
 from services.ops import businfo
 from services.ops.businfo import AliveTracker, BusInfoError, TopicMeter
 
@@ -212,10 +212,27 @@ def test_alive_tracker_counts_restarts_and_knows_what_it_cannot() -> None:
     assert AliveTracker(started_ns=s).table(s) == "no dronestab service is alive on the bus"
 
 
-def test_publishers_prefer_the_message_source() -> None:
-    assert businfo.publishers_for("link/navdata", {"link", "fusion"}) == "link"
-    assert businfo.publishers_for("vision/pose", {"link", "vision"}, {"oracle"}) == "link (source: oracle)"
-    assert businfo.publishers_for("vision/pose", {"link", "vision"}, {"vision"}) == "vision (source: vision)"
-    assert businfo.publishers_for("control/command", {"control", "teleop"}, {"teleop"}) == "teleop (source: teleop)"
-    assert businfo.publishers_for("sim/truth", {"link"}) == "link"
-    assert businfo.publishers_for("fusion/state", {"link"}) == "?"
+def test_publishers_come_from_the_graph_tokens_with_host_and_source() -> None:
+    tok = topics.PublisherToken
+    graph = [tok("link", "pc1", 10, "Navdata", "link/navdata"), tok("link", "pc1", 10, "VisionPose", "vision/pose"),
+             tok("vision", "pc2", 20, "VisionPose", "vision/pose"), tok("teleop", "pc1", 30, "ControlCommand",
+             "control/command"), tok("teleop", "pc1", 31, "ControlCommand", "control/command")]  # fmt: skip
+    assert businfo.publishers_for("link/navdata", graph) == "link@pc1"
+    assert businfo.publishers_for("vision/pose", graph, {"oracle"}) == "link@pc1, vision@pc2 (source: oracle)"
+    assert businfo.publishers_for("control/command", graph) == "teleop@pc1[30], teleop@pc1[31]"  # two on one host
+    assert businfo.publishers_for("fusion/state", graph) == "?"
+    assert businfo.type_for("link/navdata", graph) == "Navdata"
+    odd = [*graph, tok("fake", "pc3", 40, "Navdata", "fusion/state")]
+    assert businfo.type_for("fusion/state", odd) == "FusionState (declared: Navdata)"
+    assert businfo.type_for("x/y", [tok("a", "h", 1, "Foo", "x/y")]) == "Foo (not in schemas.topics)"
+    assert businfo.type_for("x/y", []) == "? (not in schemas.topics)"
+
+
+def test_graph_keys_round_trip_and_reject_others() -> None:
+    k = topics.graph_key("d2", "vision", "my host#1", 42, "VisionPose", "vision/pose")
+    assert k == "dronestab/d2/graph/vision/my_host_1/42/VisionPose/vision/pose"
+    assert topics.parse_graph_key("d2", k) == topics.PublisherToken("vision", "my_host_1", 42, "VisionPose",
+                                                                     "vision/pose")  # fmt: skip
+    assert topics.parse_graph_key("d3", k) is None  # another drone's
+    assert topics.parse_graph_key("d2", "dronestab/d2/graph/vision/h/notapid/T/x") is None
+    assert topics.parse_graph_key("d2", "dronestab/d2/graph/vision/h/1/T") is None  # no topic
