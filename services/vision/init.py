@@ -338,6 +338,9 @@ class InitResult:
     prior_angle_deg: float = math.nan  # angle between the chosen solution's and the prior's direction (nan: no prior)
     n_ambiguous: int = 0  # tracks dropped as ambiguous (repeated texture, edges)
     direction_sigma_deg: float = math.nan  # 1-sigma uncertainty of the translation direction the tracks give
+    # The images contradicted the motion prior and overruled it (InitConfig.prior_overrule_sigma_deg): the prior's
+    # length cannot be the scale then; the caller must fix it from another sensor (the altimeter) or refuse.
+    prior_overruled: bool = False
     n_tracked: int = 0
     n_inliers: int = 0
     n_points: int = 0
@@ -571,13 +574,14 @@ class Initialiser:
         # conditioned: it is the fallback. A scene the homography does not explain gets no homography solution.
         preferred = "homography" if res.homography_ratio > cfg.homography_ratio else "essential"
         order = ["homography", "essential"] if preferred == "homography" else ["essential"]
-        chosen, why_not = self._choose(sols, order, prior, rays1, rays2, inl_e, inl_h)
+        chosen, why_not, overruled = self._choose(sols, order, prior, rays1, rays2, inl_e, inl_h)
         if chosen is None:
             res.model = preferred
             res.reason = why_not
             return res
         res.model = chosen.model
         res.prior_angle_deg = chosen.prior_angle_deg
+        res.prior_overruled = overruled
         inl = (inl_h if chosen.model == "homography" else inl_e).copy()
         inl[np.flatnonzero(inl)[~chosen.good]] = False
         res.n_inliers = int(inl.sum())
@@ -590,6 +594,18 @@ class Initialiser:
         par_all = _angles_deg((R @ rays1[inl].T).T, rays2[inl])
         res.median_parallax_deg = float(np.median(par_all))
         res.direction_sigma_deg = direction_sigma_deg(R, chosen.t, xy1[inl], xy2[inl])
+        if overruled and not res.direction_sigma_deg <= cfg.prior_overrule_sigma_deg:
+            res.reason = (
+                f"{why_not}; the images' own solution fixes its direction only to +-{res.direction_sigma_deg:.2f} deg "
+                f"(1 sigma) > {cfg.prior_overrule_sigma_deg:g} deg needed to overrule the prior"
+            )
+            return res
+        if overruled and res.n_inliers < cfg.prior_overrule_inlier_ratio * res.n_tracked:
+            res.reason = (
+                f"{why_not}; the images' own solution explains only {res.n_inliers} of {res.n_tracked} tracks "
+                f"(< {cfg.prior_overrule_inlier_ratio:g} needed to overrule the prior)"
+            )
+            return res
         if not res.direction_sigma_deg <= cfg.max_direction_sigma_deg:
             res.reason = (
                 f"the images do not fix the direction of the move: +-{res.direction_sigma_deg:.1f} deg (1 sigma) > "
@@ -598,7 +614,8 @@ class Initialiser:
                 "sparse); move farther between the keyframes"
             )
             return res
-        min_par = cfg.min_median_parallax_prior_deg if prior is not None else cfg.min_median_parallax_deg
+        guarded = prior is not None and not overruled
+        min_par = cfg.min_median_parallax_prior_deg if guarded else cfg.min_median_parallax_deg
         if res.median_parallax_deg < min_par:
             res.reason = (
                 f"too little parallax: median {res.median_parallax_deg:.2f} deg < {min_par} deg (baseline too small "
@@ -644,11 +661,16 @@ class Initialiser:
         rays2: FloatArray,
         inl_e: npt.NDArray[np.bool_],
         inl_h: npt.NDArray[np.bool_],
-    ) -> tuple[_Solution | None, str]:
-        """The relative pose to build on, or None and why. Per model (the preferred one first), the solutions putting
-        nearly as many points in front of both cameras as the best one are plausible; with a prior, the plausible
-        one that agrees with it (within `max_prior_angle_deg`) wins, else the other model is tried; without one, the
-        best wins unless a plane's homography leaves two distinct motions (then nothing decides between them)."""
+    ) -> tuple[_Solution | None, str, bool]:
+        """The relative pose to build on (or None), why not, and whether it overrules the prior. Per model (the
+        preferred one first), the solutions putting nearly as many points in front of both cameras as the best one
+        are plausible; with a prior, the plausible one that agrees with it (within `max_prior_angle_deg`) wins, else
+        the other model is tried; without one, the best wins unless a plane's homography leaves two distinct motions
+        (then nothing decides between them). When no model agrees with the prior and the essential matrix has a
+        single plausible solution (cheirality decides it: no rival more than 10 deg away), that solution is returned
+        as overruling the prior (`prior_overrule_sigma_deg` > 0; the caller still checks that the images fix its
+        direction to that precision): a wind the navdata-only filter does not see moves the drone farther than the
+        manoeuvre, so the filter's direction is wrong while the images' is right."""
         cfg = self.config
         notes: list[str] = []
         for model in order:
@@ -666,7 +688,7 @@ class Initialiser:
             if prior is not None:
                 agree = [sol for sol in plausible if sol.prior_angle_deg <= cfg.max_prior_angle_deg]
                 if agree:
-                    return agree[0], ""
+                    return agree[0], "", False
                 near = min(plausible, key=lambda sol: sol.prior_angle_deg)
                 m = (inl_h if model == "homography" else inl_e).copy()
                 m[np.flatnonzero(m)[~near.good]] = False
@@ -685,16 +707,27 @@ class Initialiser:
                     f"{_fmt_dir(rivals[0].centre_dir)} explain the images equally well ({best.n_good} and "
                     f"{rivals[0].n_good} points in front); a motion prior would decide"
                 )
-                return None, notes[-1]
-            return best, ""
+                return None, notes[-1], False
+            return best, "", False
         if prior is not None:
-            return None, (
+            why = (
                 "no solution agrees with the motion prior: "
                 + "; ".join(notes)
                 + ". Either the prior is wrong, or the parallax is too small to show the direction (a far scene): "
                 "move farther between the keyframes"
             )
-        return None, "no usable relative pose: " + ("; ".join(notes) or "no solution")
+            lst = sols["essential"]
+            if cfg.prior_overrule_sigma_deg > 0 and lst:
+                best_n = max(sol.n_good for sol in lst)
+                plausible = sorted(
+                    (sol for sol in lst if sol.n_good >= cfg.solution_ambiguity_ratio * best_n),
+                    key=lambda sol: -sol.n_good,
+                )
+                rivals = [s for s in plausible[1:] if _angle_between_deg(s.centre_dir, plausible[0].centre_dir) > 10.0]
+                if best_n >= cfg.min_inliers and not rivals:
+                    return plausible[0], why, True
+            return None, why, False
+        return None, "no usable relative pose: " + ("; ".join(notes) or "no solution"), False
 
     def _build_map(
         self,

@@ -114,6 +114,19 @@ class InitConfig:
     # at 2x the move 0.2-1.0; gymnasium 1.6-2.9 (the prior-guarded results 4.7-12.5 deg off), at 2x 0.9-6.5
     # (0.7-17.8 deg off: the 17.8 at 2.2). It underestimates the real error 2-4x (systematic track errors).
     max_direction_sigma_deg: float = tunable(1.5, "deg", 0.05, 90.0)
+    # [deg] the images may overrule a contradicting motion prior (the essential matrix's solution, cheirality
+    # unambiguous) when they fix its direction to this (1 sigma; 0: never). The prior's sideways part is the
+    # navdata-only filter's, which a wind it does not model leaves wrong: house-frontage's 1 m/s drifted the drone
+    # 1-2 m (truth) while the filter saw < 0.2 m (2026-12). An overruling init must take its scale from the
+    # altimeter (mapper_core.altimeter_scale) or is refused; the images of a near scene fix the direction to
+    # 0.3-1.1 deg (house-frontage, 0.6 m drift + 25 cm climb: 3 of 5 pass), a far scene's (gymnasium, 0.8-2.6 at
+    # the same move) stay above this and the prior guards them.
+    prior_overrule_sigma_deg: float = tunable(0.6, "deg", 0.0, 90.0)
+    # [-] ... and when its inliers (in front of both cameras) are at least this fraction of the tracks, and its
+    # median parallax reaches min_median_parallax_deg (the unguarded minimum). Measured (house-frontage, 60 cm left +
+    # 25 cm up against a 10 cm right prior): right solutions 0.92-0.97 of the tracks; a wrong RANSAC solution
+    # without intermediate frames 0.57 (181 of 320, parallax 0.40 deg, 90 deg off) with a small sigma (0.41 deg).
+    prior_overrule_inlier_ratio: float = tunable(0.85, "-", 0.0, 1.0)
     # triangulated points must reproject this well in both keyframes
     max_reprojection_px: float = tunable(2.0, "px", 0.1, 20.0)
     # points with less parallax (ill-defined depth) are not kept

@@ -22,6 +22,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass
 
@@ -56,7 +57,31 @@ class MapperStats:
 
 
 ALTIMETER_MIN_CLIMB_M = 0.05  # [m] a climb between the init keyframes at least this large fixes the scale ...
-ALTIMETER_MIN_DIRECTION_Z = 0.3  # [-] ... when the baseline direction the map sees climbs at least this steeply
+ALTIMETER_MIN_DIRECTION_Z = 0.3  # [-] ... when the baseline direction the map sees climbs at least this steeply,
+# or, for a flatter direction (a wind the navdata-only filter does not see carried the drone sideways during the
+# climb: house-frontage, 1-2 m in 10 s), when the images fix the direction well enough that the scale's relative
+# error, ALTIMETER_SIGMA_FACTOR x sin(direction sigma) / |u_z|, stays below ALTIMETER_MAX_SCALE_ERROR. The factor
+# covers init.direction_sigma_deg underestimating the real error 2-4x (mapper_config.InitConfig).
+ALTIMETER_MAX_SCALE_ERROR = 0.10  # [-]
+ALTIMETER_SIGMA_FACTOR = 3.0  # [-]
+
+
+def altimeter_scale(delta_map: np.ndarray, u_map: np.ndarray, direction_sigma_deg: float) -> float | None:
+    """The factor that makes the map's climb between the init keyframes the altimeter's, or None when the altimeter
+    cannot fix the scale. `delta_map`: the filter's move between the keyframes (map frame, z up, [m]; its z is the
+    altimeter's, precise, its x/y the navdata velocities', which drift and are blind to what the filter mis-models);
+    `u_map`: the unit direction of keyframe 2's centre in the map (the images' direction, scaled by the baseline
+    length); `direction_sigma_deg`: the images' 1-sigma direction uncertainty (init.direction_sigma_deg).
+    The map's climb per metre of baseline is u_z, so the factor is (delta_z / u_z) / |delta|."""
+    dz, uz = float(delta_map[2]), float(u_map[2])
+    baseline = float(np.linalg.norm(delta_map))
+    if abs(dz) < ALTIMETER_MIN_CLIMB_M or dz * uz <= 0.0 or baseline <= 0.0:
+        return None
+    if abs(uz) < ALTIMETER_MIN_DIRECTION_Z:
+        sig = math.radians(direction_sigma_deg) if math.isfinite(direction_sigma_deg) else math.inf
+        if not ALTIMETER_SIGMA_FACTOR * math.sin(min(sig, math.pi / 2)) / abs(uz) <= ALTIMETER_MAX_SCALE_ERROR:
+            return None
+    return (dz / uz) / baseline
 
 
 def scale_map(m: Map, factor: float) -> None:
@@ -157,17 +182,24 @@ class MapperCore:
             ids = sorted(m.keyframes)
             how = "the baseline length"
             u = m.keyframes[ids[1]].centre / max(float(np.linalg.norm(m.keyframes[ids[1]].centre)), 1e-12)
-            if (
-                abs(delta[2]) >= ALTIMETER_MIN_CLIMB_M
-                and abs(u[2]) >= ALTIMETER_MIN_DIRECTION_Z
-                and delta[2] * u[2] > 0
-            ):
-                # The altimeter's climb over the climb the map sees per metre of baseline: the scale from the
-                # precise sensor alone (tum_ardrone weighs z x3 for the same reason).
-                factor = (delta[2] / u[2]) / baseline
+            # The altimeter's climb over the climb the map sees per metre of baseline: the scale from the precise
+            # sensor alone (tum_ardrone weighs z x3 for the same reason).
+            factor = altimeter_scale(delta, u, res.direction_sigma_deg)
+            if factor is None and res.prior_overruled:
+                # The images overruled the filter's direction: its length is no scale either.
+                why = (f"the images' direction overruled the filter's move ({res.reason or 'no agreeing solution'}) "
+                       f"but the altimeter's climb {delta[2] * 100:+.1f} cm cannot fix the scale (map climb "
+                       f"{u[2]:+.2f} per metre): climb more between the keyframes")  # fmt: skip
+                self.stats.init_failures += 1
+                self.stats.last_message = why
+                log.warning("initialisation failed: %s", why)
+                return self._update(c.t_sample_ns, "init_failed", why)
+            if factor is not None:
                 scale_map(m, factor)
                 how = f"the altimeter's {delta[2] * 100:+.1f} cm ({(factor - 1) * 100:+.0f} % vs the baseline length)"
                 baseline *= factor
+            if res.prior_overruled:
+                how += f"; the images overruled the filter's direction, {res.prior_angle_deg:.0f} deg off"
             relabel_keyframes(m, {ids[0]: first.keyframe_id, ids[1]: c.keyframe_id})
             m.reset_counter = self._reset_counter
             m.scale_metric = True

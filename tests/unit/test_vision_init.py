@@ -253,6 +253,12 @@ def test_a_contradicting_prior_fails_an_otherwise_fine_init(world):
     ini.start(world["img1"], CAMERA, world["T1"][:3, :3])
     ok = ini.finish(world["img2"], CAMERA, BASELINE_M, motion_prior_cam1=right)
     assert ok.ok and ok.model == "essential" and ok.prior_angle_deg < 10.0, ok.reason
+    # The near room fixes the direction well: by default the images overrule a contradicting prior, flagged so
+    # the mapper takes the scale from the altimeter or refuses (this sideways move has no climb: refused there).
+    ini.start(world["img1"], CAMERA, world["T1"][:3, :3])
+    over = ini.finish(world["img2"], CAMERA, BASELINE_M, motion_prior_cam1=-right)
+    assert over.ok and over.prior_overruled and over.prior_angle_deg > 150.0, over.reason
+    ini = Initialiser(InitConfig(prior_overrule_sigma_deg=0.0))
     ini.start(world["img1"], CAMERA, world["T1"][:3, :3])
     res = ini.finish(world["img2"], CAMERA, BASELINE_M, motion_prior_cam1=-right)
     assert not res.ok and res.map is None
@@ -286,3 +292,34 @@ def test_prior_and_model_config_checks():
         InitConfig(homography_ratio=1.5)
     with pytest.raises(ValueError):
         InitConfig(ambiguity_radius_px=4.0, ambiguity_exclusion_px=8.0)
+
+
+# --- a wind the navdata-only filter does not see: the images overrule its direction ---------------------------
+
+
+def test_a_wind_drift_the_filter_missed_is_overruled_by_a_near_scene_and_refused_in_a_far_one():
+    """House-frontage on the bus: 1 m/s of wind carried the drone 1-2 m sideways during the manoeuvre while the
+    navdata-only filter saw it hold still, so its motion prior (10 cm right + 25 cm up) was ~90 deg from the true
+    move (here 60 cm left + 25 cm up). The near house fixes the direction to < 0.6 deg: the essential matrix's
+    solution overrules the prior and is right. With overruling off the same pair is refused; the far gymnasium
+    (direction fixed only to ~1 deg) is refused at the same move and the same wrong prior; and a wrong RANSAC
+    solution with a small sigma (seed 1 without intermediate frames: 181 of 320 tracks, 90 deg off) is refused for
+    explaining too few of the tracks."""
+    wrong_prior_world = np.array([0.0, -0.10, 0.25])  # the filter's move: right (world -y at yaw 0) and up
+    img1, img2, T1, delta, _ = _right_up_pair(load_scene("house-frontage"), 7, right_m=-0.6, up_m=0.25)
+    prior = T1[:3, :3].T @ wrong_prior_world / np.linalg.norm(wrong_prior_world)
+    res = _init(img1, img2, T1, delta, prior)
+    assert res.ok, res.reason
+    assert res.prior_overruled and res.prior_angle_deg > 70.0
+    assert res.direction_sigma_deg <= InitConfig().prior_overrule_sigma_deg
+    assert _kf2_error(res, delta)[1] < 2.0
+    off = _init(img1, img2, T1, delta, prior, InitConfig(prior_overrule_sigma_deg=0.0))
+    assert not off.ok and off.map is None and "prior" in off.reason, off.reason
+    agreeing = _init(img1, img2, T1, delta, T1[:3, :3].T @ delta / np.linalg.norm(delta))
+    assert agreeing.ok and not agreeing.prior_overruled
+    g1, g2, gT1, gdelta, _ = _right_up_pair(load_scene("gymnasium"), 3, right_m=-0.6, up_m=0.25)
+    far = _init(g1, g2, gT1, gdelta, gT1[:3, :3].T @ wrong_prior_world / np.linalg.norm(wrong_prior_world))
+    assert not far.ok and far.map is None and "overrule" in far.reason, far.reason
+    w1, w2, wT1, wdelta, _ = _right_up_pair(load_scene("house-frontage"), 1, right_m=-0.6, up_m=0.25)
+    wrong = _init(w1, w2, wT1, wdelta, wT1[:3, :3].T @ wrong_prior_world / np.linalg.norm(wrong_prior_world))
+    assert not wrong.ok and wrong.map is None and "tracks" in wrong.reason, wrong.reason
