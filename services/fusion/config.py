@@ -146,10 +146,34 @@ class FusionConfig:
         0.001,
         5.0,
         "[anchor] σ_d 0.05; [tuned] NEES",
-        "RMS of the disturbance acceleration (turbulence, trim error, wind) per axis",
+        "RMS of the disturbance acceleration (turbulence, gusts; the steady wind and trim: the wind states) per axis",
     )
     disturbance_correlation_s: float = _p(
         2.0, "s", 0.05, 1000.0, "[anchor] ~1 s; [tuned]", "correlation time of the disturbance"
+    )
+    wind_states: bool = _flag(
+        True,
+        (True, False),
+        "[physics] rotor drag acts on the air-relative velocity; [tuned] house-frontage vision-cut probe",
+        "carry the wind (air velocity, world x/y, random walk): drag on v − w, the hover leans into it",
+    )
+    wind_sigma_m_s: float = _p(
+        1.0,
+        "m/s",
+        0.0,
+        10.0,
+        "[estimate] indoors 0, the house frontage's light wind 1 m/s; the AR.Drone flies in ≲ 5 m/s",
+        "initial σ of the wind per axis (at every navdata sample on the ground: the wind is learnt in the air)",
+    )
+    wind_process_noise_m_s_sqrt_s: float = _p(
+        0.1,
+        "m/s/√s",
+        0.0,
+        5.0,
+        "[sim] house-frontage gusts 0.15 m/s² RMS, τ 2 s ≈ 0.26 m/s of wind: 0.26/√s; [tuned] 0.1: in-process "
+        "hold house-frontage 0.105 m (0.2: 0.085, 0.05: 0.128), college-room 0.020 (0.2: 0.021); indoor "
+        "prediction (test_fusion_sim) 0.027 m/s (0.02: 0.026, 0.2: 0.031)",
+        "random walk of the wind (the slow part of the gusts; the fast part is the disturbance)",
     )
     velocity_bias_states: bool = _flag(
         True, (True, False), "[anchor] + [tuned]", "carry the navdata velocity bias (heading frame) in the state"

@@ -1,6 +1,6 @@
-"""The joint EKF over the 16-state model (model.py) and the per-measurement fusion logic.
+"""The joint EKF over the 18-state model (model.py) and the per-measurement fusion logic.
 
-Role: `FusionFilter` owns the mean, the full 16x16 covariance (no decoupled sub-filters: every cross-covariance is
+Role: `FusionFilter` owns the mean, the full 18x18 covariance (no decoupled sub-filters: every cross-covariance is
 kept, unlike tum_ardrone) and the small discrete state of the fusion logic (vision tracking/lost, re-acquisition,
 map alignment, counters). It processes one sample at a time, in sample-time order; buffer.py calls it, rewinds it
 to snapshots and replays it. No clock, no bus, one thread.
@@ -11,7 +11,9 @@ Measurements (all at their sample time):
     z = Rz(−ψ)·v_xy + b (b the bias state). σ per sample = σ_v·√((1+ρ)/(1−ρ)), ρ = exp(−Δt/τ_corr): the noise is
     correlated over ~20 ms, so at 200 Hz consecutive samples are not independent. While vision tracks, σ is
     `navdata_velocity_sigma_vision_good_m_s` (honest 0.1 m/s by default; tum_ardrone's √200 ignores it).
-  - roll, pitch: z = (φ, θ).
+  - roll, pitch: z = (φ, θ). In wind (model.py: drag on v − w) a steady tilt without acceleration is the wind w.
+  - on the ground (`flying` false) the wind state is reset to 0 with its prior σ: the ground holds the drone, so
+    nothing there says what the air does (and the level attitude would otherwise "learn" w = 0 with certainty).
   - yaw: z = ψ + offset (wrapped). An innovation beyond `yaw_jump_threshold_rad` is a jump of the navdata yaw's
     zero (seen ~160° at take-off on real drones): the offset is reset to z − ψ (uncertain again) and the sample
     is not fused.
@@ -261,6 +263,7 @@ class FusionFilter:
         var[m.FLOOR] = cfg.altitude_sigma_m**2
         var[[m.DX, m.DY]] = self.noise.gm_sigma2[[m.DX, m.DY]]
         var[[m.BX, m.BY]] = self.noise.gm_sigma2[[m.BX, m.BY]]
+        var[[m.WX, m.WY]] = self._wind_prior_var()
         self.x = x
         self.P = np.diag(var)
         L = self.logic
@@ -268,6 +271,17 @@ class FusionFilter:
         L.t_ns = s.t_ns
         L.last_nav_ns = s.t_ns
         L.flying = s.flying
+
+    def _wind_prior_var(self) -> float:
+        return self.cfg.wind_sigma_m_s**2 if self.cfg.wind_states else 0.0
+
+    def _reset_wind(self) -> None:
+        """Forget the wind: 0 with its prior variance, uncorrelated (on the ground: see module docstring)."""
+        for i in (m.WX, m.WY):
+            self.x[i] = 0.0
+            self.P[i, :] = 0.0
+            self.P[:, i] = 0.0
+            self.P[i, i] = self._wind_prior_var()
 
     def process_navdata(self, s: NavSample) -> None:
         cfg = self.cfg
@@ -356,6 +370,8 @@ class FusionFilter:
         y, S, PHt = self._innovation(np.array(rows_z), np.array(rows_h), H, np.array(rows_r), tuple(wrap))
         S_inv = cast(Array, np.linalg.inv(S))
         self._apply(y, S_inv, PHt)
+        if not s.flying:
+            self._reset_wind()
 
     def _first_altitude(self, altitude: float) -> None:
         """Before vision the altimeter defines z (floor 0); after it, the floor is re-based on the visual z."""
@@ -554,8 +570,8 @@ class FusionFilter:
         return y2, S_inv, PHt
 
     def _rebase_on_vision(self, z: Array, R: Array, frame_change: bool = True) -> None:
-        """Jump the pose onto a visual pose: position and yaw from it, velocity and disturbance rotated with the
-        yaw change, the navdata yaw offset and the floor kept consistent with navdata.
+        """Jump the pose onto a visual pose: position and yaw from it, velocity, disturbance and wind rotated with
+        the yaw change, the navdata yaw offset and the floor kept consistent with navdata.
 
         `frame_change`: the world frame itself moved (the first map defines it): reset_counter + 1, so consumers
         carry their targets over. A re-base inside the same map (vision kept disagreeing with a drifted estimate)
@@ -568,6 +584,7 @@ class FusionFilter:
         Rz2 = rot_z(dpsi)[:2, :2]
         T[m.VX : m.VY + 1, m.VX : m.VY + 1] = Rz2
         T[m.DX : m.DY + 1, m.DX : m.DY + 1] = Rz2
+        T[m.WX : m.WY + 1, m.WX : m.WY + 1] = Rz2
         x = T @ x
         x[m.FLOOR] += z[2] - x[m.PZ]
         x[m.YAW_OFFSET] = wrap_angle(x[m.YAW_OFFSET] - dpsi)

@@ -12,10 +12,11 @@ State (world frame z up; indices below), after the paper's 10-D state plus the e
     7    pitch θ          [rad]   about body y left, > 0 nose down
     8    yaw ψ            [rad]   about world z, > 0 counter-clockwise, wrapped to [-π, π)
     9    yaw rate r       [rad/s]
-    10-11 dx, dy          [m/s²]  horizontal disturbance acceleration (turbulence, wind, trim error), Gauss-Markov
+    10-11 dx, dy          [m/s²]  horizontal disturbance acceleration (turbulence, gusts), Gauss-Markov
     12   yaw offset       [rad]   navdata yaw − world yaw (the navdata yaw has no fixed zero), random walk
     13   floor            [m]     world z of the altimeter's zero: altitude = z − floor (re-based at floor steps)
     14-15 bx, by          [m/s]   navdata velocity bias, heading frame, Gauss-Markov
+    16-17 wx, wy          [m/s]   wind: the air's velocity, world frame, random walk (`wind_states`; 0 indoors)
 
 Input: a `Command` of fractions (project signs, schemas/control_command.py) or the firmware's hover (PCMD flag 0).
 
@@ -25,7 +26,7 @@ Model — tum_ardrone's closed loop (Engel et al.; constants c1..c8 in ANCHORS.m
     θ̇ = (θ_ref − θ)/τ_tilt            θ_ref = tilt_gain · euler_angle_max · u_pitch
     ṙ = (r_ref − r)/τ_yaw,  ψ̇ = r      r_ref = yaw_rate_gain · control_yaw · u_yaw        (tum c5, c6)
     v̇z = (vz_ref − vz)/τ_vz            vz_ref = vz_gain · control_vz_max · u_vz (× vz_descent_gain if < 0)  (c7, c8)
-    v̇xy = k_a·g·h(φ, θ, ψ) − c_drag·vxy + d                                            (tum c1, c2 = k_a·g/c1)
+    v̇xy = k_a·g·h(φ, θ, ψ) − c_drag·(vxy − w) + d                                      (tum c1, c2 = k_a·g/c1)
     h = (cosψ·tanθ + sinψ·tanφ/cosθ,  sinψ·tanθ − cosψ·tanφ/cosθ)
 
 h is the horizontal part of the thrust direction R·e_z with R = Rz(ψ)·Ry(θ)·Rx(φ), divided by cosφ·cosθ (the
@@ -35,9 +36,19 @@ row of Rz(−ψ)), and θ is listed twice (the second should be ψ). We use the 
 Rz(−ψ) in the navdata velocity model (ekf.py). tum's own f_x, f_y use the drone's native angle signs; at small
 tilt they are h's first-order terms.
 
-In the firmware's hover (PCMD flag 0) the firmware itself nulls the speed: a_ref = −k_hover·v (heading frame),
-tilt_ref = atan(a_ref/g); yaw rate and climb are 0. With gaz 0 the firmware holds altitude on the ultrasound, which
-the model approximates as vz_ref = 0 (the process noise covers the difference).
+The rotor drag acts on the velocity relative to the air, v − w (tum's c1 was identified indoors, w = 0): a steady
+wind pushes the drone with c_drag·w, and a drone holding still in it leans into it without accelerating. Without
+w the model cannot explain that steady tilt: every attitude innovation is one-signed, the fast disturbance d (tight
+prior) cannot hold it, and the update leaks it through the cross-covariance attitude → velocity → position (measured
+in house-frontage, 1 m/s wind: the navdata-only position ran 1.6–3.3 m away in 14 s). d stays for what is fast
+(turbulence, gusts); w, a slow random walk, takes the steady part — and the trim error, which looks the same.
+
+In the firmware's hover (PCMD flag 0) the firmware itself nulls the ground speed: a_ref = −k_hover·v − c_drag·w
+(heading frame), tilt_ref = atan(a_ref/g); yaw rate and climb are 0. The wind term is the firmware's position loop
+settled (services/sim/firmware.py holds its dead-reckoned position: in a steady wind it stands slightly downwind,
+tilted into the wind, ground speed 0); its transient after a push is left to d and the process noise. With
+k_hover = 0 the hover is zero tilt (no wind cancelled either). With gaz 0 the firmware holds altitude on the
+ultrasound, which the model approximates as vz_ref = 0 (the process noise covers the difference).
 
 Discretisation over dt (exact for every linear part, attitude held at its start value for the tilt term):
 first-order lags exactly (exp(−dt/τ)); the horizontal channel is a linear drag with constant forcing, integrated
@@ -59,11 +70,11 @@ from services.fusion.config import GRAVITY_M_S2, FusionConfig
 Array = npt.NDArray[np.float64]
 
 PX, PY, PZ, VX, VY, VZ, ROLL, PITCH, YAW, YAW_RATE = range(10)
-DX, DY, YAW_OFFSET, FLOOR, BX, BY = range(10, 16)
-N_STATES: Final = 16
+DX, DY, YAW_OFFSET, FLOOR, BX, BY, WX, WY = range(10, 18)
+N_STATES: Final = 18
 STATE_NAMES: Final = (
     "x", "y", "z", "vx", "vy", "vz", "roll", "pitch", "yaw", "yaw_rate",
-    "dx", "dy", "yaw_offset", "floor", "bx", "by",
+    "dx", "dy", "yaw_offset", "floor", "bx", "by", "wind_x", "wind_y",
 )  # fmt: skip
 
 
@@ -97,6 +108,7 @@ class ModelParams:
     hover_gain_1_s: float
     tau_disturbance_s: float  # 0: the disturbance states are off
     tau_bias_s: float  # 0: the bias states are off
+    wind_states: bool  # False: w is not used (stays 0)
 
     @classmethod
     def from_config(cls, cfg: FusionConfig) -> ModelParams:
@@ -114,15 +126,19 @@ class ModelParams:
             hover_gain_1_s=cfg.hover_velocity_gain_1_s,
             tau_disturbance_s=cfg.disturbance_correlation_s if cfg.disturbance_states else 0.0,
             tau_bias_s=cfg.velocity_bias_correlation_s if cfg.velocity_bias_states else 0.0,
+            wind_states=cfg.wind_states,
         )
 
 
-def references(
-    cmd: Command, vx: float, vy: float, yaw: float, p: ModelParams
-) -> tuple[float, float, float, float, tuple[float, float, float, float, float, float] | None]:
-    """(roll_ref, pitch_ref, yaw_rate_ref, vz_ref, dref): what the inner loops track under `cmd`.
+_NO_DREF: Final = ((0.0,) * 5, (0.0,) * 5)
 
-    `dref` is None for a flying command; in hover it holds ∂roll_ref/∂(vx, vy, yaw), ∂pitch_ref/∂(vx, vy, yaw).
+
+def references(
+    cmd: Command, vx: float, vy: float, yaw: float, p: ModelParams, wx: float = 0.0, wy: float = 0.0
+) -> tuple[float, float, float, float, tuple[tuple[float, ...], tuple[float, ...]] | None]:
+    """(roll_ref, pitch_ref, yaw_rate_ref, vz_ref, dref): what the inner loops track under `cmd` (wind wx, wy).
+
+    `dref` is None for a flying command; in hover it holds (∂roll_ref, ∂pitch_ref) / ∂(vx, vy, yaw, wx, wy).
     """
     if not cmd.hover:
         vz_ref = p.vz_per_fraction_m_s * cmd.vz
@@ -137,35 +153,40 @@ def references(
         )
     k = p.hover_gain_1_s
     if k == 0.0:
-        return 0.0, 0.0, 0.0, 0.0, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        return 0.0, 0.0, 0.0, 0.0, _NO_DREF
+    C = p.drag_1_s if p.wind_states else 0.0
     c, s = math.cos(yaw), math.sin(yaw)
     g = GRAVITY_M_S2
-    ahx = -k * (c * vx + s * vy)  # commanded acceleration, heading frame
-    ahy = -k * (-s * vx + c * vy)
+    awx = -k * vx - C * wx  # commanded acceleration, world frame: brake the ground speed, cancel the wind's drag
+    awy = -k * vy - C * wy
+    ahx = c * awx + s * awy  # heading frame
+    ahy = -s * awx + c * awy
     pitch_ref = math.atan(ahx / g)
     roll_ref = -math.atan(ahy / g)
     lim = p.tilt_max_rad
-    # d(ahx) = (−k·c, −k·s, ahy)·d(vx, vy, ψ); d(ahy) = (k·s, −k·c, −ahx)·d(vx, vy, ψ)
+    # d(ahx) = (−k·c, −k·s, ahy, −C·c, −C·s)·d(vx, vy, ψ, wx, wy); d(ahy) = (k·s, −k·c, −ahx, C·s, −C·c)·d(...)
     if abs(pitch_ref) > lim:
         pitch_ref = math.copysign(lim, pitch_ref)
-        dp = (0.0, 0.0, 0.0)
+        dp: tuple[float, ...] = _NO_DREF[0]
     else:
         f = 1.0 / (g * (1.0 + (ahx / g) ** 2))
-        dp = (-k * c * f, -k * s * f, ahy * f)
+        dp = (-k * c * f, -k * s * f, ahy * f, -C * c * f, -C * s * f)
     if abs(roll_ref) > lim:
         roll_ref = math.copysign(lim, roll_ref)
-        dr = (0.0, 0.0, 0.0)
+        dr: tuple[float, ...] = _NO_DREF[0]
     else:
         f = -1.0 / (g * (1.0 + (ahy / g) ** 2))
-        dr = (k * s * f, -k * c * f, -ahx * f)
-    return roll_ref, pitch_ref, 0.0, 0.0, (*dr, *dp)
+        dr = (k * s * f, -k * c * f, -ahx * f, C * s * f, -C * c * f)
+    return roll_ref, pitch_ref, 0.0, 0.0, (dr, dp)
 
 
 def step(x: Array, cmd: Command, dt: float, p: ModelParams, F: Array | None = None) -> Array:
-    """The state `dt` seconds later under `cmd` (see module docstring). If `F` (16x16) is given, the Jacobian
+    """The state `dt` seconds later under `cmd` (see module docstring). If `F` (N_STATES²) is given, the Jacobian
     ∂step/∂x is written into it (every entry)."""
-    (px, py, pz, vx, vy, vz, phi, th, psi, r, dx, dy, off, fl, bx, by) = x.tolist()
-    phi_r, th_r, r_r, vz_r, dref = references(cmd, vx, vy, psi, p)
+    (px, py, pz, vx, vy, vz, phi, th, psi, r, dx, dy, off, fl, bx, by, wx, wy) = x.tolist()
+    if not p.wind_states:
+        wx = wy = 0.0
+    phi_r, th_r, r_r, vz_r, dref = references(cmd, vx, vy, psi, p, wx, wy)
 
     a_t = math.exp(-dt / p.tau_tilt_s)
     a_r = math.exp(-dt / p.tau_yaw_s)
@@ -183,8 +204,8 @@ def step(x: Array, cmd: Command, dt: float, p: ModelParams, F: Array | None = No
     hx = cps * tth + sps * tph / cth
     hy = sps * tth - cps * tph / cth
     G = p.accel_gain_m_s2
-    fx = G * hx + dx
-    fy = G * hy + dy
+    fx = G * hx + dx + c * wx  # the forcing of v̇ = −c·v + f: tilt, disturbance, the wind's drag
+    fy = G * hy + dy + c * wy
 
     lag_r = p.tau_yaw_s * (1.0 - a_r)
     lag_z = p.tau_vz_s * (1.0 - a_z)
@@ -205,6 +226,8 @@ def step(x: Array, cmd: Command, dt: float, p: ModelParams, F: Array | None = No
         fl,
         bx * a_b,
         by * a_b,
+        wx,
+        wy,
     ]
     if F is not None:
         F.fill(0.0)
@@ -230,14 +253,16 @@ def step(x: Array, cmd: Command, dt: float, p: ModelParams, F: Array | None = No
         F[YAW_RATE, YAW_RATE] = a_r
         F[DX, DX] = F[DY, DY] = a_d
         F[BX, BX] = F[BY, BY] = a_b
-        if dref is not None:  # hover: the tilt references depend on the velocity and the yaw
+        if not p.wind_states:
+            F[WX, WX] = F[WY, WY] = 0.0
+        else:
+            F[PX, WX] = F[PY, WY] = gamma * c
+            F[VX, WX] = F[VY, WY] = beta * c
+        if dref is not None:  # hover: the tilt references depend on the velocity, the yaw and the wind
             w = 1.0 - a_t
-            F[ROLL, VX] = w * dref[0]
-            F[ROLL, VY] = w * dref[1]
-            F[ROLL, YAW] = w * dref[2]
-            F[PITCH, VX] = w * dref[3]
-            F[PITCH, VY] = w * dref[4]
-            F[PITCH, YAW] = w * dref[5]
+            for j, col in enumerate((VX, VY, YAW, WX, WY)):
+                F[ROLL, col] = w * dref[0][j]
+                F[PITCH, col] = w * dref[1][j]
     return np.array(new)
 
 
@@ -245,9 +270,9 @@ def step(x: Array, cmd: Command, dt: float, p: ModelParams, F: Array | None = No
 class ProcessNoise:
     """Discrete process noise: diag(Q) = rate·dt for the random walks, σ²·(1 − a²) for the Gauss-Markov states."""
 
-    rate: Array  # (16,) variance per second of the random-walk states (0 for the Gauss-Markov ones)
-    gm_sigma2: Array  # (16,) stationary variance of the Gauss-Markov states (0 elsewhere)
-    gm_tau_s: Array  # (16,) their correlation times (1 elsewhere, unused)
+    rate: Array  # (N_STATES,) variance per second of the random-walk states (0 for the Gauss-Markov ones)
+    gm_sigma2: Array  # (N_STATES,) stationary variance of the Gauss-Markov states (0 elsewhere)
+    gm_tau_s: Array  # (N_STATES,) their correlation times (1 elsewhere, unused)
 
     @classmethod
     def from_config(cls, cfg: FusionConfig) -> ProcessNoise:
@@ -260,6 +285,8 @@ class ProcessNoise:
         rate[YAW_RATE] = cfg.yaw_rate_process_noise_rad_s_sqrt_s**2
         rate[YAW_OFFSET] = cfg.yaw_offset_process_noise_rad_sqrt_s**2
         rate[FLOOR] = cfg.floor_process_noise_m_sqrt_s**2
+        if cfg.wind_states:
+            rate[[WX, WY]] = cfg.wind_process_noise_m_s_sqrt_s**2
         sig2 = np.zeros(N_STATES)
         tau = np.ones(N_STATES)
         if cfg.disturbance_states:

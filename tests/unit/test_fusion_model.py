@@ -27,6 +27,7 @@ def _random_state(rng: np.random.Generator) -> np.ndarray:
     x[m.YAW_OFFSET] = rng.uniform(-2, 2)
     x[m.FLOOR] = rng.uniform(-0.3, 0.3)
     x[m.BX], x[m.BY] = rng.uniform(-0.05, 0.05, 2)
+    x[m.WX], x[m.WY] = rng.uniform(-1.5, 1.5, 2)
     return x
 
 
@@ -108,13 +109,13 @@ def test_gauss_markov_states_keep_their_stationary_variance() -> None:
 
 
 def test_disabled_extra_states_stay_zero() -> None:
-    cfg = FusionConfig(disturbance_states=False, velocity_bias_states=False)
+    cfg = FusionConfig(disturbance_states=False, velocity_bias_states=False, wind_states=False)
     p = ModelParams.from_config(cfg)
     x = np.zeros(m.N_STATES)
-    x[m.DX] = x[m.BX] = 0.3
+    x[m.DX] = x[m.BX] = x[m.WY] = 0.3
     y = m.step(x, Command(hover=False), 0.01, p)
-    assert y[m.DX] == 0.0 and y[m.BX] == 0.0
-    assert np.all(ProcessNoise.from_config(cfg).diagonal(0.01)[[m.DX, m.DY, m.BX, m.BY]] == 0.0)
+    assert y[m.DX] == 0.0 and y[m.BX] == 0.0 and y[m.WY] == 0.0 and y[m.VY] == 0.0  # the wind pushes nothing
+    assert np.all(ProcessNoise.from_config(cfg).diagonal(0.01)[[m.DX, m.DY, m.BX, m.BY, m.WX, m.WY]] == 0.0)
 
 
 # --- the config ----------------------------------------------------------------------------------------------

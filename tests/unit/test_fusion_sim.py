@@ -101,7 +101,9 @@ def test_prediction_beats_the_unpredicted_state(fused: Replay) -> None:
 
 
 def test_disturbance_states_improve_the_prediction(flight: SimRun, fused: Replay) -> None:
-    without = replay(flight, FusionConfig(disturbance_states=False))
+    # The force states together: the fast disturbance d and the slow wind w (indoors w takes the trim error and the
+    # slow part of the turbulence, which d alone carried before the wind states; d alone now adds ~nothing here).
+    without = replay(flight, FusionConfig(disturbance_states=False, wind_states=False))
     assert fused.predicted_velocity_rms < 0.9 * without.predicted_velocity_rms
     assert fused.predicted_position_rms < without.predicted_position_rms
 
