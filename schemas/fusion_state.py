@@ -5,7 +5,9 @@
 
 `disturbance_x/y` are the filter's estimated horizontal disturbance acceleration (turbulence, wind, trim error: the
 part of the acceleration its model of the commands does not explain), world frame, predicted to `t_predicted_ns`,
-with their variances: the controller may cancel it with a tilt (feed-forward). Optional (0 when absent: messages
+with their variances: the controller may cancel it with a tilt (feed-forward). With the fusion's wind states it is
+the external force per mass on a drone at zero ground speed: the fast disturbance d plus the wind's drag c_drag·w
+(services/fusion/core.py `_disturbance`), the variance that of the sum. Optional (0 when absent: messages
 without them still decode; variance 0 with mean 0 means "no estimate").
 
 `T_map_cam`/`v_map_cam` are the filtered state expressed in the visual map the filter is aligned to (map

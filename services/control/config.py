@@ -291,7 +291,11 @@ class ControlConfig:
     """[m/s²] 0.001–5. Feed-forward only while both disturbance standard deviations (FusionState.disturbance_var_x/y)
     are below this: the estimate must have learnt something. [tuned] fusion's prior is 0.04 m/s²
     (FusionConfig.disturbance_sigma_m_s2), which the variance relaxes back to without measurements; holding on
-    vision it stays at 0.033–0.037 m/s²."""
+    vision it stays at 0.033–0.037 m/s². Measured 2026-12 (in-process hold, oracle): 0.045 before the wind states,
+    0.063 with them (the variance of d + c_drag·w, indoors and in house-frontage), so the feed-forward is off in
+    both; a gate of 0.08 (on) held no better: error after 0.111 m against 0.105 in house-frontage (seeds 0-2),
+    0.026 against 0.020 in college-room (seeds 0-4; rms 0.045 both): left as it is until the feed-forward is
+    re-tuned for the wind force."""
     model: ModelConfig = field(default_factory=ModelConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     goto: GotoConfig = field(default_factory=GotoConfig)

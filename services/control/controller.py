@@ -14,7 +14,8 @@ Every output is clamped (the x/y pair as a vector to the tilt limit) and lies in
 
 Disturbance feed-forward (ControlConfig.disturbance_feedforward): fusion estimates the horizontal acceleration its
 model of the commands does not explain (turbulence, wind, the trim error; FusionState.disturbance_x/y, world frame,
-at the predicted time, with variances). The law adds the tilt that cancels it, −atan(gain·d/g)/euler_angle_max per
+at the predicted time, with variances; with fusion's wind states it includes the wind's drag c_drag·w, so the
+drone leans into a steady wind). The law adds the tilt that cancels it, −atan(gain·d/g)/euler_angle_max per
 world axis (clamped as a vector to `disturbance_ff_max_u`), to the x/y outputs before the rotation into the body, so a
 steady push leaves no PD offset and a gust is answered before it has moved the drone. It is off while either
 variance is above `disturbance_ff_max_sigma_m_s2`² or absent (0: an older fusion).

@@ -11,7 +11,7 @@ times are passed in (only to measure ages), every decision uses the messages' sa
     state = core.state_at(now)  # filtered state at the newest sample + the state predicted to now + horizon
 
 Pieces: buffer.py (delay compensation, output predictor), ekf.py (the joint EKF and its logic), model.py (the
-closed-loop model), scale.py (the map scale). The 10-D public state is the first 10 of the filter's 16 states.
+closed-loop model), scale.py (the map scale). The 10-D public state is the first 10 of the filter's 18 states.
 """
 
 from __future__ import annotations
@@ -221,7 +221,7 @@ class FusionCore:
         return self.filter.logic.t_ns
 
     def predict(self, t_ns: int) -> Array:
-        """The 16-state mean predicted to t_ns (≥ the filter time) with the commands in force."""
+        """The 18-state mean predicted to t_ns (≥ the filter time) with the commands in force."""
         f = self.filter
         return predict_mean(f.x, f.logic.t_ns, t_ns, self.commands, f.params, self._out_step_ns)
 
@@ -235,7 +235,7 @@ class FusionCore:
         x = f.x
         xp = predict_mean(x, L.t_ns, t_pred, self.commands, f.params, self._out_step_ns)
         used = L.tracking and L.t_ns - L.last_vision_fused_ns <= self._timeout_ns
-        var_dx, var_dy = self._disturbance_variance(t_pred)
+        (dist_x, dist_y), (var_dx, var_dy) = self._disturbance(xp, t_pred)
         cam = f.camera_in_map()
         T_map_cam: list[float] = [] if cam is None else cam[0].ravel().tolist()
         v_map_cam: list[float] = [] if cam is None else cam[1].tolist()
@@ -251,8 +251,8 @@ class FusionCore:
             map_scale=L.scale,
             yaw_offset=float(x[m.YAW_OFFSET]),
             reset_counter=L.reset_counter,
-            disturbance_x=float(xp[m.DX]),
-            disturbance_y=float(xp[m.DY]),
+            disturbance_x=dist_x,
+            disturbance_y=dist_y,
             disturbance_var_x=var_dx,
             disturbance_var_y=var_dy,
             map_reset_counter=map_rc,
@@ -261,21 +261,29 @@ class FusionCore:
             v_map_cam=v_map_cam,
         )
 
-    def _disturbance_variance(self, t_pred_ns: int) -> tuple[float, float]:
-        """[m²/s⁴] Variances of the disturbance states (dx, dy) carried from the filter time to t_pred_ns: the
-        Gauss-Markov process relaxes towards its stationary variance, a²·P + σ²·(1 − a²), a = exp(−Δt/τ).
-        (0, 0) when the filter carries no disturbance states."""
+    def _disturbance(self, xp: Array, t_pred_ns: int) -> tuple[tuple[float, float], tuple[float, float]]:
+        """((ax, ay) [m/s²], their variances [m²/s⁴]): the external horizontal acceleration on a drone at zero
+        ground speed, world frame, at t_pred_ns — the disturbance d plus the wind's drag c_drag·w (model.py:
+        v̇ = k_a·g·h − c_drag·v + d + c_drag·w), what the controller's feed-forward leans against. `xp` is the mean
+        there; the variances are carried from the filter time: d relaxes as a Gauss-Markov process (a = exp(−Δt/τ):
+        a²·P + σ²·(1 − a²)), w walks (+ rate·Δt), their covariance decays by a. Variance (0, 0) with no such states."""
         f = self.filter
-        tau = f.params.tau_disturbance_s
-        if tau <= 0.0:
-            return 0.0, 0.0
+        p = f.params
+        P = f.P
         dt = max(t_pred_ns - f.logic.t_ns, 0) * 1e-9
-        a2 = math.exp(-2.0 * dt / tau)
+        tau = p.tau_disturbance_s
+        a = math.exp(-dt / tau) if tau > 0.0 else 0.0
         sig2 = f.noise.gm_sigma2
-        return (
-            float(a2 * f.P[m.DX, m.DX] + (1.0 - a2) * sig2[m.DX]),
-            float(a2 * f.P[m.DY, m.DY] + (1.0 - a2) * sig2[m.DY]),
-        )
+        c = p.drag_1_s if p.wind_states else 0.0
+        wind_walk = f.noise.rate[m.WX] * dt if p.wind_states else 0.0
+        mean: list[float] = []
+        var: list[float] = []
+        for i, j in ((m.DX, m.WX), (m.DY, m.WY)):
+            var_d = a * a * P[i, i] + (1.0 - a * a) * sig2[i] if tau > 0.0 else 0.0
+            var_w = P[j, j] + wind_walk if c > 0.0 else 0.0
+            mean.append(float(xp[i] + c * xp[j]))
+            var.append(float(var_d + c * c * var_w + 2.0 * c * a * P[i, j]))
+        return (mean[0], mean[1]), (var[0], var[1])
 
     def status(self) -> dict[str, object]:
         """Counters and measured ages, for logs and the service's status line."""

@@ -202,14 +202,18 @@ def test_scripted_flight_tracks_the_truth() -> None:
     xp = sc.truth.get(st.t_predicted_ns)
     if xp is not None:
         assert abs(st.predicted.x - xp[0]) < 0.01 and abs(st.predicted.y - xp[1]) < 0.01
-    # The disturbance estimate (for the controller's feed-forward): the predicted mean of the dx, dy states, its
-    # variance carried to the same time, informed (below the Gauss-Markov prior) but never below the filter's own.
+    # The disturbance estimate (for the controller's feed-forward): the external force per mass at the predicted
+    # time, d + c_drag·w (the disturbance and the wind's drag), its variance carried to the same time, informed
+    # (below the prior of the sum) but never below the filter's own variance of that sum.
     x_pred = core.predict(st.t_predicted_ns)
-    assert st.disturbance_x == pytest.approx(x_pred[m.DX]) and st.disturbance_y == pytest.approx(x_pred[m.DY])
-    prior = core.config.disturbance_sigma_m_s2**2
+    c = core.config.drag_1_s
+    assert st.disturbance_x == pytest.approx(x_pred[m.DX] + c * x_pred[m.WX])
+    assert st.disturbance_y == pytest.approx(x_pred[m.DY] + c * x_pred[m.WY])
+    prior = core.config.disturbance_sigma_m_s2**2 + (c * core.config.wind_sigma_m_s) ** 2
     P = core.filter.P
-    assert P[m.DX, m.DX] <= st.disturbance_var_x < prior
-    assert P[m.DY, m.DY] <= st.disturbance_var_y < prior
+    for d, w, var in ((m.DX, m.WX, st.disturbance_var_x), (m.DY, m.WY, st.disturbance_var_y)):
+        own = P[d, d] + c * c * P[w, w] + 2 * c * P[d, w]
+        assert own <= var < 0.1 * prior
 
 
 def test_yaw_offset_is_estimated_and_a_160_degree_jump_is_handled() -> None:
