@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields
 
-from dronestab.tunables import check_tunables, tunable
+from dronestab.tunables import check_tunables, choice, tunable
 
 
 @dataclass(frozen=True)
@@ -24,6 +24,27 @@ class TrackerConfig:
     # `scene_fast_threshold`), so the map is made of corners the tracker finds again.
     fast_threshold_poor: int = tunable(6, "grey levels", 1, 120)
     poor_scene_corners: int = tunable(250, "corners", 0, 100_000)  # see fast_threshold_poor
+    # [level] In a texture-poor view (as above) every map point is searched at this pyramid level or coarser, its
+    # template taken from its source keyframe's pyramid at that level: a low-contrast surface (plaster) has its
+    # texture at the scale of tens of pixels, which an 8x8 patch at level 0 does not see (bare wall: 10 of 363
+    # level-0 matches within 1 px of the truth, 290 at level 2). pyramid_levels or more: off.
+    poor_search_level: int = tunable(2, "level", 0, 6)
+    # [level] ... and in the coarse stage at this level or coarser: its wide radius costs a quarter of the dense
+    # candidates a level up (bare wall in flight: coarse search 30-40 ms per frame at level 2).
+    poor_coarse_level: int = tunable(3, "level", 0, 6)
+    # In a texture-poor view the candidates at levels >= poor_search_level are every pixel within the search radius
+    # rather than only the FAST corners (which a low-contrast surface gives at random places), with the template
+    # texture check below instead of the corner as the evidence; the ratio test against a distinct second minimum
+    # (repeated texture) is kept.
+    poor_dense_search: bool = choice(True, (True, False))
+    # [grey level^2 per px^2] the smaller structure-tensor eigenvalue a template needs to be searched densely
+    # (patch.py `template_texture`): flat patches are not searched. Plaster at level 2 is ~1-10; larger values drop
+    # most of it (bare wall with a ground-truth map: 0.25 -> 263 found per frame, 2 -> 142, 10 -> lost).
+    poor_min_template_texture: float = tunable(0.25, "grey level^2 per px^2", 0.0, 1e4)
+    # [-] and the ratio of its smaller to its larger eigenvalue: parallel stripes (radiator fins) slide along
+    # themselves (bare wall: matches on the radiator > 3 px wrong 1008 of 5548 without it, 46 of 3028 at 0.1; 0.2
+    # drops the gymnasium's lines too).
+    poor_min_template_isotropy: float = tunable(0.1, "-", 0.0, 1.0)
     # corners nearer the edge are dropped (the 8x8 patch + sub-pixel room)
     fast_border_px: int = tunable(6, "level px", 5, 32)
     # --- projection / visibility ------------------------------------------------------------------------------------

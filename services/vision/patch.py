@@ -32,6 +32,9 @@ in a target view:
    the fine stage, as PTAM does). Chosen over forward-additive GN (image gradients re-sampled each iteration) because
    it costs half as much per iteration for the same accuracy on these 8x8 patches (both < 0.05 px on noisy renders).
    If no FAST corner lies within the radius the point is not found (PTAM's behaviour: the corner is the evidence).
+   With `dense_from_level` (the tracker in a texture-poor view) the candidates at those levels are every pixel in
+   the radius instead, and the template must carry 2-D texture (`template_texture`: flat patches and parallel
+   stripes are not searched); the ratio test is the same.
 
 Two paths with identical results: `find_point` (one point, plain loops, the reference) and `find_points` (batched
 numpy: candidates of every level by one pair of binary searches, templates only for points with a candidate by
@@ -75,6 +78,7 @@ SUBPIX_STEP_TOL_LEVEL_PX = 0.03  # [level px] converged when a Gauss-Newton step
 SUBPIX_MAX_SHIFT_LEVEL_PX = 2.0  # [level px] a refinement moving farther from its corner has failed
 MIN_WARP_RATIO = 0.25  # PTAM: reject warps whose det / 4^L at the search level is outside [0.25, 3]
 MAX_WARP_RATIO = 3.0
+DENSE_BORDER_PX = 6  # [level px] dense candidates stay this far from the edge (the FAST border of the tracker)
 
 # Template offsets (target level px) with a one-pixel border: -5..4; the 8x8 core is -4..3.
 _OFFS10 = np.arange(-PATCH_HALF - 1, PATCH_HALF + 1, dtype=np.float64)
@@ -441,6 +445,10 @@ def find_points_arrays(
     point_cache: PointCache | None = None,
     cache_rows: IntArray | None = None,
     subpix_iterations: int = SUBPIX_ITERATIONS,
+    min_template_texture: float = 0.0,
+    min_template_isotropy: float = 0.0,
+    dense_from_level: int | None = None,
+    dense_border_px: int = DENSE_BORDER_PX,
 ) -> MatchArrays:
     """Batched patch search on point arrays (N rows): the tracker's entry point; same results as `find_point`
     (without `point_cache`; with it, templates within PTAM's refresh limit are reused, see `PointCache`).
@@ -450,6 +458,15 @@ def find_points_arrays(
     `prepare_target(target_pyramid, target_corners)` if the caller searches the same frame more than once.
     point_cache + cache_rows (N,): the caller's `make_point_cache` over its points and each query's row in it.
     subpix_iterations: the sub-pixel refinement's iteration cap (`SUBPIX_ITERATIONS` as `find_point`).
+    min_template_texture [grey level^2 per px^2], min_template_isotropy [-]: a point whose warped template's
+    `template_texture` (smaller eigenvalue) is below the first, or whose eigenvalue ratio (smaller / larger) is below
+    the second, is not searched (not found); 0 (the defaults, `find_point`'s behaviour) searches every template.
+    The tracker sets them when it searches densely (below): without a corner as the evidence, a flat patch would
+    match the noise anywhere and a patch of parallel stripes (a radiator's fins) would slide along them.
+    dense_from_level: points whose search level is >= this take every pixel within their radius (at least
+    `dense_border_px` from the level's edge) as a candidate instead of the FAST corners (None: corners only, as
+    `find_point`); the ratio test then compares the best with the best candidate `MIN_SEPARATION_LEVEL_PX` away,
+    as for corners.
 
     Order of work: warps and search levels for all points, then the candidate corners, then templates only for
     points with at least one candidate, their ZMSSDs against per-frame zero-mean corner patches, the ratio test and
@@ -512,8 +529,10 @@ def find_points_arrays(
     lo = np.searchsorted(prep.corner_key, key0 + (cy - r_l), side="left")
     hi = np.searchsorted(prep.corner_key, key0 + (cy + r_l), side="right")
     cnt = hi - lo
+    dense_rows = np.flatnonzero(levels_here >= dense_from_level) if dense_from_level is not None else idx[:0]
+    cnt[dense_rows] = 0
     total = int(cnt.sum())
-    if total == 0:
+    if total == 0 and len(dense_rows) == 0:
         return out
     pr = np.repeat(np.arange(len(idx)), cnt)  # candidate -> row below idx
     ci = np.repeat(lo - (np.cumsum(cnt) - cnt), cnt) + np.arange(total)  # candidate -> corner (all levels)
@@ -521,8 +540,10 @@ def find_points_arrays(
     dy = prep.corner_y[ci] - cy[pr]
     keep = (dx * dx + dy * dy <= r_l[pr] ** 2) & prep.corner_ok[ci]
     pr, ci = pr[keep], ci[keep]
+    pr_d, qx_d, qy_d = _dense_candidates(prep, dense_rows, levels_here, cx, cy, r_l, dense_border_px)
     has_cand = np.zeros(len(idx), bool)
     has_cand[pr] = True
+    has_cand[pr_d] = True
 
     # Templates (only for points with a candidate): M = inv(A_S) * 2^L maps target level-L offsets to source
     # level-S offsets.
@@ -572,18 +593,30 @@ def find_points_arrays(
     tpos[tr[tm_ok]] = np.arange(int(np.count_nonzero(tm_ok)))
     core, gx, gy = _template_gradients(t10[tm_ok])
     core_zm = core - core.mean(axis=1, keepdims=True)
+    if min_template_texture > 0.0 or min_template_isotropy > 0.0:
+        lam_min, lam_max = template_texture(gx, gy)
+        weak = np.flatnonzero((lam_min < min_template_texture) | (lam_min < min_template_isotropy * lam_max))
+        tpos[np.isin(tpos, weak)] = -1
 
     # ZMSSD of every candidate, best and best distinct second per point.
     tp = tpos[pr]
     v = tp >= 0
     if not v.all():
         pr, ci, tp = pr[v], ci[v], tp[v]
+    patches = prep.corner_patches(ci)
+    qx, qy = prep.corner_x[ci], prep.corner_y[ci]
+    if len(pr_d):
+        tp_d = tpos[pr_d]
+        v = tp_d >= 0
+        pr_d, qx_d, qy_d, tp_d = pr_d[v], qx_d[v], qy_d[v], tp_d[v]
+        patches = np.concatenate([patches, _window_patches(prep, levels_here[pr_d], qx_d, qy_d)])
+        pr, tp = np.concatenate([pr, pr_d]), np.concatenate([tp, tp_d])
+        qx, qy = np.concatenate([qx, qx_d]), np.concatenate([qy, qy_d])
     best = np.full(len(idx), np.inf)
     second = np.full(len(idx), np.inf)
     best_pos = np.zeros((len(idx), 2))
     if len(pr):
-        qx, qy = prep.corner_x[ci], prep.corner_y[ci]
-        diff = prep.corner_patches(ci) - core_zm[tp]
+        diff = patches - core_zm[tp]
         scores = np.einsum("ij,ij->i", diff, diff)
         # Best per point: sort by (point, score).
         order = np.lexsort((scores, pr))
@@ -614,6 +647,56 @@ def find_points_arrays(
     out.uv[gi] = (pos + 0.5) * np.power(2.0, lv)[:, None] - 0.5
     out.subpixel[gi] = conv
     return out
+
+
+def template_texture(gx: FloatArray, gy: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Texture of templates from their gradients (..., 64): the smaller and the larger eigenvalue of the structure
+    tensor mean(g g^T) [grey level^2 per px^2] (the smaller is Shi-Tomasi's score). Both near 0 for a flat patch;
+    for parallel stripes the smaller is small against the larger (no gradient along them: the aperture problem);
+    only a patch with both large pins a 2-D position."""
+    a = np.mean(gx * gx, axis=-1)
+    b = np.mean(gx * gy, axis=-1)
+    d = np.mean(gy * gy, axis=-1)
+    half = np.sqrt(0.25 * (a - d) ** 2 + b * b)
+    mid = 0.5 * (a + d)
+    lam_min: FloatArray = mid - half
+    lam_max: FloatArray = mid + half
+    return lam_min, lam_max
+
+
+def _dense_candidates(
+    prep: PreparedTarget,
+    rows: IntArray,
+    levels: IntArray,
+    cx: FloatArray,
+    cy: FloatArray,
+    r_l: FloatArray,
+    border_px: int,
+) -> tuple[IntArray, FloatArray, FloatArray]:
+    """Every integer pixel within radius `r_l` (level px) of the centres (cx, cy) of `rows`, at least `border_px`
+    from the edge of the row's level: (row, x, y) per candidate."""
+    if len(rows) == 0:
+        return np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
+    rad = math.ceil(float(r_l[rows].max()))
+    off = np.arange(-rad, rad + 1, dtype=np.float64)
+    ox, oy = (a.ravel() for a in np.meshgrid(off, off))
+    qx = np.rint(cx[rows])[:, None] + ox[None, :]
+    qy = np.rint(cy[rows])[:, None] + oy[None, :]
+    lv = levels[rows]
+    b = float(max(border_px, PATCH_HALF))
+    keep = (qx - cx[rows, None]) ** 2 + (qy - cy[rows, None]) ** 2 <= r_l[rows, None] ** 2
+    keep &= (qx >= b) & (qy >= b)
+    keep &= (qx <= prep.width[lv][:, None] - 1 - b) & (qy <= prep.height[lv][:, None] - 1 - b)
+    r_i, k_i = np.nonzero(keep)
+    return rows[r_i], qx[r_i, k_i], qy[r_i, k_i]
+
+
+def _window_patches(prep: PreparedTarget, level: IntArray, x: FloatArray, y: FloatArray) -> FloatArray:
+    """(K, 64) zero-mean 8x8 target patches centred (template convention) on integer pixels (x, y) of `level`."""
+    r = prep.row0[level] + y.astype(np.int64) - PATCH_HALF
+    pn = prep.windows8[r, x.astype(np.int64) - PATCH_HALF].reshape(len(x), -1).astype(np.float64)
+    pn -= pn.mean(axis=1, keepdims=True)
+    return pn
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,15 @@
 Per frame (`Tracker.track`):
 
 1. Pyramid (2x2 box levels) and FAST corners per level (OpenCV FAST-9, non-maximum suppressed, no Shi-Tomasi
-   scoring: the tracker only needs corner positions).
+   scoring: the tracker only needs corner positions). A view with fewer than `poor_scene_corners` level-0 corners
+   at `fast_threshold` is texture-poor (the bare wall, the gymnasium): its corners are detected at
+   `fast_threshold_poor`, and every point is searched at level `poor_search_level` or coarser (its template from
+   its source keyframe's pyramid at that level) with every pixel in the radius as a candidate
+   (`poor_dense_search`), not only the FAST corners — a low-contrast plaster has its texture at tens of pixels,
+   which an 8x8 level-0 patch does not see and where FAST fires at noise and codec block edges (bare wall with a
+   ground-truth map, H.264 frames: lost on every frame before, 100 % good and 2-3 mm RMS after). Without a corner
+   as the evidence, templates too flat (`poor_min_template_texture`) or striped (`poor_min_template_isotropy`,
+   the radiator's fins) are not searched; the ratio test against repeated texture stays.
 2. Prior pose: `prior_T_world_cam` if given (the fusion state in this map, core.py `fusion_prior`), then, as the
    fallback when that prior does not track (a filter gone wrong), a decaying constant-velocity model from
    the last two tracked poses (the velocity twist is scaled by `velocity_decay_per_frame` per frame; no
@@ -53,7 +61,13 @@ import numpy.typing as npt
 from services.vision.config import TrackerConfig
 from services.vision.features import Corners, build_pyramid, detect_fast, scene_fast_threshold
 from services.vision.map import Camera, Keyframe, Map, new_keyframe
-from services.vision.patch import MatchArrays, PointCache, find_points_arrays, make_point_cache, prepare_target
+from services.vision.patch import (
+    MatchArrays,
+    PointCache,
+    find_points_arrays,
+    make_point_cache,
+    prepare_target,
+)
 from services.vision.pose import PoseResult, estimate_pose, level_sigma_px
 from services.vision.relocaliser import Relocaliser, make_thumbnail
 from services.vision.se3 import exp_se3, inverse, log_se3
@@ -105,6 +119,7 @@ class _MapArrays:
     source_level: IntArray
     source_uv: FloatArray
     source_kf: IntArray
+    source_max_level: IntArray  # coarsest pyramid level of each point's source keyframe
     cache: PointCache  # plane hits and templates per row, reused across frames (patch.py)
 
 
@@ -189,6 +204,7 @@ class Tracker:
         self.lost_frames = 0
         self.last_result: TrackResult | None = None
         self._scene_depth: float | None = None  # [m] median inlier depth of the last tracked frame
+        self._poor_view = False  # this frame is texture-poor (module docstring, step 1)
 
     # --- state ------------------------------------------------------------------------------------------------------
     def reset(self, T_world_cam: FloatArray | None = None, t_sample_ns: int = 0) -> None:
@@ -222,6 +238,7 @@ class Tracker:
             source_level=np.array([p.source_level for p in pts], dtype=np.int64),
             source_uv=source_uv,
             source_kf=source_kf,
+            source_max_level=np.array([len(m.keyframes[p.source_kf].pyramid) - 1 for p in pts], dtype=np.int64),
             cache=make_point_cache(p_world, normal_world, source_uv, source_kf, m.keyframes),
         )
         return self._arrays
@@ -306,7 +323,8 @@ class Tracker:
         timings: dict[str, float] = {}
         pyr = build_pyramid(image, cfg.pyramid_levels)
         corners = detect_corners(pyr, cfg.fast_threshold, cfg.fast_border_px)
-        if len(corners[0].uv) < cfg.poor_scene_corners and cfg.fast_threshold_poor < cfg.fast_threshold:
+        self._poor_view = len(corners[0].uv) < cfg.poor_scene_corners
+        if self._poor_view and cfg.fast_threshold_poor < cfg.fast_threshold:
             corners = detect_corners(pyr, cfg.fast_threshold_poor, cfg.fast_border_px)  # a texture-poor view
         t1 = time.perf_counter()
         timings["pyramid_fast"] = (t1 - t0) * 1e3
@@ -410,6 +428,21 @@ class Tracker:
         idx = np.flatnonzero(ok)
         return idx, uv[idx]
 
+    def _low_texture_search(self) -> bool:
+        """This frame is searched the texture-poor way (module docstring, step 1); `poor_search_level` at or past
+        the pyramid's last level turns it off."""
+        return self._poor_view and self.config.poor_search_level < self.config.pyramid_levels
+
+    def _source_levels(self, arr: _MapArrays, coarse: bool = False) -> IntArray:
+        """The level each point's template is taken from: its source level, or in a texture-poor view at least
+        `poor_search_level` (`poor_coarse_level` in the coarse stage; as far as its source keyframe's pyramid
+        goes)."""
+        lv = max(self.config.poor_search_level, self.config.poor_coarse_level if coarse else 0)
+        if not self._low_texture_search() or lv <= 0:
+            return arr.source_level
+        out: IntArray = np.maximum(arr.source_level, np.minimum(lv, arr.source_max_level))
+        return out
+
     def _search(
         self,
         arr: _MapArrays,
@@ -420,10 +453,11 @@ class Tracker:
         radius: float,
         allowed_levels: tuple[int, int] | None = None,
     ) -> MatchArrays:
+        dense = self._low_texture_search() and self.config.poor_dense_search
         return find_points_arrays(
             arr.p_world[idx],
             arr.normal_world[idx],
-            arr.source_level[idx],
+            self._source_levels(arr, coarse=allowed_levels is not None)[idx],
             arr.source_uv[idx],
             arr.source_kf[idx],
             self.map.keyframes,
@@ -439,6 +473,10 @@ class Tracker:
             point_cache=arr.cache,
             cache_rows=idx,
             subpix_iterations=self.config.subpix_iterations,
+            min_template_texture=self.config.poor_min_template_texture if dense else 0.0,
+            min_template_isotropy=self.config.poor_min_template_isotropy if dense else 0.0,
+            dense_from_level=self.config.poor_search_level if dense else None,
+            dense_border_px=self.config.fast_border_px,
         )
 
     def _pose(
@@ -481,8 +519,10 @@ class Tracker:
         timings.setdefault("coarse_search", 0.0)
         timings.setdefault("coarse_pose", 0.0)
         if coarse and cfg.coarse_points > 0 and len(idx):
-            cand = np.flatnonzero(arr.source_level[idx] >= cfg.coarse_min_level - 1)
-            cand = _evenly(cand, 2 * cfg.coarse_points)
+            cand = np.flatnonzero(self._source_levels(arr, coarse=True)[idx] >= cfg.coarse_min_level - 1)
+            # Twice as many searched as used, as most corner searches fail; a dense search finds most of them.
+            dense = self._low_texture_search() and cfg.poor_dense_search
+            cand = _evenly(cand, cfg.coarse_points if dense else 2 * cfg.coarse_points)
             mc = self._search(arr, idx[cand], uv[cand], prep, T_cw, coarse_radius, (cfg.coarse_min_level, n_levels))
             sel = mc.found & mc.subpixel
             if np.count_nonzero(sel) > cfg.coarse_points:
