@@ -265,7 +265,9 @@ def cmd_up(args: argparse.Namespace) -> int:
     if not args.fake_drone:
         if not args.oracle_vision:
             specs.append(ServiceSpec("vision", dronestab_argv("vision")))
-        specs.append(ServiceSpec("fusion", dronestab_argv("fusion")))
+        # A killed fusion's successor resumes from its estimate (services/fusion/resume.py).
+        fusion_resume = str(run_dir / "fusion-resume.json")
+        specs.append(ServiceSpec("fusion", dronestab_argv("fusion", "--resume-file", fusion_resume)))
         # A killed control's successor resumes its hold from this note (services/control/resume.py).
         resume = str(run_dir / "control-resume.json")
         specs.append(ServiceSpec("control", dronestab_argv("control", "--resume-file", resume)))
@@ -400,7 +402,7 @@ def cmd_fusion(args: argparse.Namespace) -> int:
     cfg = FusionConfig.from_toml(args.fusion_config, base) if args.fusion_config else base
     stop = _stop_event()
     with Bus.open(_bus_options(args), args.drone_id, SERVICE_NAME) as bus:  # type: ignore[arg-type]
-        return run_fusion(cfg, bus, duration_s=args.duration, stop=stop)
+        return run_fusion(cfg, bus, duration_s=args.duration, stop=stop, resume_file=args.resume_file)
 
 
 def cmd_vision(args: argparse.Namespace) -> int:
@@ -777,6 +779,8 @@ def build_parser() -> argparse.ArgumentParser:
     fus = sub.add_parser("fusion", help="the EKF service (navdata + visual pose → fusion/state) / identify the model")
     fus.add_argument("--fusion-config", type=Path, metavar="FILE.toml", help="[fusion] tunables (FusionConfig)")
     fus.add_argument("--duration", type=float, help="[s] stop after this long")
+    fus.add_argument("--resume-file", type=Path, metavar="FILE.json",
+                     help="keep a note of the estimate here; a restarted fusion resumes from a fresh one")  # fmt: skip
     _add_bus_args(fus)
     fus.set_defaults(func=cmd_fusion)
     fus_sub = fus.add_subparsers(dest="fusion_command", metavar="SUBCOMMAND")

@@ -272,9 +272,11 @@ def _services(plan: Plan, opts: FaultOptions, address: str, fault_log: Path, wor
     sim += [] if video else ["--no-video"]
     link = ["link", "--drone", address, "--navdata-mode", "full"] + ([] if video else ["--no-video"])
     control = ["control", *plan.control_args]
-    if plan.process:  # as `dronestab up` runs it: a restarted control resumes the hold from the note
+    fusion = ["fusion"]
+    if plan.process:  # as `dronestab up` runs them: a restarted control / fusion resumes from its note
         control += ["--resume-file", str(work / f"{plan.name}.control-resume.json")]
-    out = [("sim", sim), ("link", link), ("fusion", ["fusion"]), ("control", control)]
+        fusion += ["--resume-file", str(work / f"{plan.name}.fusion-resume.json")]
+    out = [("sim", sim), ("link", link), ("fusion", fusion), ("control", control)]
     return out + ([("vision", ["vision"])] if opts.mode == "vision" else [])
 
 

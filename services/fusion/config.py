@@ -239,6 +239,31 @@ class FusionConfig:
     navdata_vz: bool = _flag(
         False, (True, False), "[proto] the AR.Drone 2's demo vz is 0", "fuse navdata v_body.z (off: it is always 0)"
     )
+    navdata_accel: bool = _flag(
+        True,
+        (True, False),
+        "[physics] a quadrotor's accelerometer reads rotor drag + external forces, not its tilt",
+        "fuse the horizontal accelerometer (full-mode navdata acc_body): measures disturbance − drag·v + bias",
+    )
+    navdata_accel_sigma_m_s2: float = _p(
+        0.4,
+        "m/s²",
+        0.01,
+        20.0,
+        "[sim] SensorConfig accel noise 5 mg + rotor vibration 40 mg",
+        "accelerometer x/y noise per sample (white)",
+    )
+    accel_bias_sigma_m_s2: float = _p(
+        0.3, "m/s²", 0.0, 5.0, "[sim] accel_bias_mg 30 mg", "initial σ of the accelerometer x/y bias"
+    )
+    accel_bias_process_noise_m_s2_sqrt_s: float = _p(
+        0.01,
+        "m/s²/√s",
+        0.0,
+        1.0,
+        "[sim] the attitude bias (0.2°, 30 s) the accelerometer cannot see: 0.034 m/s² per ~√(30/2) s",
+        "random walk of that bias (it also absorbs the slow part of the disturbance the accelerometer misses)",
+    )
 
     # --- vision measurements ------------------------------------------------------------------------------------
     vision_position_sigma_min_m: float = _p(
@@ -352,6 +377,32 @@ class FusionConfig:
     initial_attitude_sigma_rad: float = _p(2.0 * DEG, "rad", 0.0001, 1.0, "[estimate]", "roll/pitch σ at start")
     initial_position_sigma_m: float = _p(
         0.01, "m", 0.0001, 100.0, "[estimate]", "position σ at start (the world origin is the start)"
+    )
+
+    # --- a restarted process (resume.py) --------------------------------------------------------------------------
+    resume_within_s: float = _p(
+        5.0,
+        "s",
+        0.0,
+        60.0,
+        "[estimate] the supervisor restarts in ~1 s",
+        "a restarted fusion resumes from its predecessor's note if the note's state is at most this old (0: never)",
+    )
+    resume_drift_speed_m_s: float = _p(
+        0.3,
+        "m/s",
+        0.0,
+        5.0,
+        "[estimate] the firmware hover's drift after a push",
+        "on resuming, the position σ grows by this speed × the gap (no navdata was fused through it)",
+    )
+    resume_position_sigma_m: float = _p(
+        0.4,
+        "m",
+        0.0,
+        10.0,
+        "[design] above control's safety.max_position_cov_trace_m2 (0.25 m²: σ 0.29 m per axis)",
+        "on resuming, the horizontal position σ is at least this: control hovers until vision re-takes the pose",
     )
 
     # --- map scale (scale.py) ------------------------------------------------------------------------------------

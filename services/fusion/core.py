@@ -11,7 +11,7 @@ times are passed in (only to measure ages), every decision uses the messages' sa
     state = core.state_at(now)  # filtered state at the newest sample + the state predicted to now + horizon
 
 Pieces: buffer.py (delay compensation, output predictor), ekf.py (the joint EKF and its logic), model.py (the
-closed-loop model), scale.py (the map scale). The 10-D public state is the first 10 of the filter's 16 states.
+closed-loop model), scale.py (the map scale). The 10-D public state is the first 10 of the filter's 18 states.
 """
 
 from __future__ import annotations
@@ -35,6 +35,7 @@ from services.fusion.config import FusionConfig
 from services.fusion.consistency import MapConsistency
 from services.fusion.ekf import FusionFilter, NavSample, VisionSample, camera_mount
 from services.fusion.model import Array, Command
+from services.fusion.resume import FusionNote
 from services.fusion.scale import ScaleEstimator
 
 log = logging.getLogger(__name__)
@@ -58,6 +59,7 @@ def quat_to_matrix(q: Quat) -> Array:
 
 def nav_sample(msg: Navdata) -> NavSample:
     v = msg.v_body
+    a = msg.acc_body
     return NavSample(
         t_ns=msg.t_sample_ns,
         flying=msg.flying,
@@ -68,6 +70,8 @@ def nav_sample(msg: Navdata) -> NavSample:
         vx=v.x,
         vy=v.y,
         vz=v.z,
+        ax=a.x if a is not None else math.nan,
+        ay=a.y if a is not None else math.nan,
     )
 
 
@@ -111,7 +115,9 @@ class Ages:
 class FusionCore:
     """The estimator (see module docstring). Not thread-safe: one thread calls it."""
 
-    def __init__(self, config: FusionConfig | None = None) -> None:
+    def __init__(self, config: FusionConfig | None = None, resume: FusionNote | None = None) -> None:
+        """`resume`: a predecessor process's note (resume.py): the first navdata starts the filter from it if it is
+        at most `resume_within_s` old then, else from nothing."""
         self.config = cfg = config if config is not None else FusionConfig()
         self.commands = CommandBuffer(round(cfg.control_delay_s * 1e9))
         self.filter = FusionFilter(cfg, self.commands)
@@ -126,6 +132,7 @@ class FusionCore:
         self._out_step_ns = round(cfg.output_step_s * 1e9)
         self._timeout_ns = round(cfg.vision_lost_timeout_s * 1e9)
         self.restarts = 0  # filter restarts after a numerical failure
+        self.filter.pending_resume = resume
 
     # --- inputs -----------------------------------------------------------------------------------------------
     def on_message(self, msg: Navdata | VisionPose | ControlCommand, receipt_ns: int | None = None) -> None:
@@ -216,12 +223,32 @@ class FusionCore:
     def initialised(self) -> bool:
         return self.filter.logic.initialised
 
+    def note(self, now_ns: int) -> FusionNote | None:
+        """The hand-off note for a next process (resume.py), or None while there is nothing worth resuming (no
+        visual map used yet: a new process starting from nothing loses nothing)."""
+        f = self.filter
+        L = f.logic
+        if not L.initialised or not L.ever_vision or not (np.isfinite(f.x).all() and np.isfinite(f.P).all()):
+            return None
+        return FusionNote(
+            t_ns=now_ns,
+            t_filter_ns=L.t_ns,
+            x=tuple(float(v) for v in f.x),
+            var=tuple(float(v) for v in np.diag(f.P)),
+            reset_counter=L.reset_counter,
+            map_reset_counter=L.map_reset_counter,
+            scale=L.scale,
+            align_yaw=L.align_yaw,
+            align_offset=L.align_offset,
+            altitude_seen=L.alt_seen,
+        )
+
     def filter_time_ns(self) -> int:
         """Sample time of the filtered state (the newest fused sample)."""
         return self.filter.logic.t_ns
 
     def predict(self, t_ns: int) -> Array:
-        """The 16-state mean predicted to t_ns (≥ the filter time) with the commands in force."""
+        """The 18-state mean predicted to t_ns (≥ the filter time) with the commands in force."""
         f = self.filter
         return predict_mean(f.x, f.logic.t_ns, t_ns, self.commands, f.params, self._out_step_ns)
 
@@ -236,7 +263,9 @@ class FusionCore:
         xp = predict_mean(x, L.t_ns, t_pred, self.commands, f.params, self._out_step_ns)
         used = L.tracking and L.t_ns - L.last_vision_fused_ns <= self._timeout_ns
         var_dx, var_dy = self._disturbance_variance(t_pred)
-        cam = f.camera_in_map()
+        # A resumed filter's position is the predecessor's, drifted by the outage, until a pose is fused: no prior
+        # for the tracker from it.
+        cam = None if L.resumed and L.last_vision_fused_ns == 0 else f.camera_in_map()
         T_map_cam: list[float] = [] if cam is None else cam[0].ravel().tolist()
         v_map_cam: list[float] = [] if cam is None else cam[1].tolist()
         map_rc = L.map_reset_counter if cam is not None and L.map_reset_counter is not None else -1
@@ -293,4 +322,5 @@ class FusionCore:
             "map_scale": L.scale,
             "scale_pairs": len(self.scale.pairs),
             "map_refused": self.consistency.reason,
+            "resumed": L.resumed,
         }

@@ -1,6 +1,6 @@
-"""The joint EKF over the 16-state model (model.py) and the per-measurement fusion logic.
+"""The joint EKF over the 18-state model (model.py) and the per-measurement fusion logic.
 
-Role: `FusionFilter` owns the mean, the full 16x16 covariance (no decoupled sub-filters: every cross-covariance is
+Role: `FusionFilter` owns the mean, the full 18x18 covariance (no decoupled sub-filters: every cross-covariance is
 kept, unlike tum_ardrone) and the small discrete state of the fusion logic (vision tracking/lost, re-acquisition,
 map alignment, counters). It processes one sample at a time, in sample-time order; buffer.py calls it, rewinds it
 to snapshots and replays it. No clock, no bus, one thread.
@@ -11,6 +11,9 @@ Measurements (all at their sample time):
     z = Rz(−ψ)·v_xy + b (b the bias state). σ per sample = σ_v·√((1+ρ)/(1−ρ)), ρ = exp(−Δt/τ_corr): the noise is
     correlated over ~20 ms, so at 200 Hz consecutive samples are not independent. While vision tracks, σ is
     `navdata_velocity_sigma_vision_good_m_s` (honest 0.1 m/s by default; tum_ardrone's √200 ignores it).
+  - accelerometer x, y (full-mode navdata only, `navdata_accel`): z = Rz(−ψ)·(d − drag·v) + b_a, b_a a random walk.
+    The thrust is along body z, so the horizontal specific force is the drag and the external forces — it measures
+    the disturbance (turbulence, a hand) at once, which the position and speed show only after they moved.
   - roll, pitch: z = (φ, θ).
   - yaw: z = ψ + offset (wrapped). An innovation beyond `yaw_jump_threshold_rad` is a jump of the navdata yaw's
     zero (seen ~160° at take-off on real drones): the offset is reset to z − ψ (uncertain again) and the sample
@@ -44,6 +47,7 @@ from dronestab.rotations import rot_z, rotation_world_body, wrap_angle
 from services.fusion import model as m
 from services.fusion.config import FusionConfig
 from services.fusion.model import Array, Command, ModelParams, ProcessNoise
+from services.fusion.resume import FusionNote
 
 N: Final = m.N_STATES
 _DIAG: Final = slice(None, None, N + 1)
@@ -62,6 +66,8 @@ class NavSample:
     vx: float  # [m/s] heading frame forward
     vy: float  # [m/s] heading frame left
     vz: float  # [m/s] up (0 on the AR.Drone 2)
+    ax: float = math.nan  # [m/s²] accelerometer, body x forward (full mode only; NaN: none)
+    ay: float = math.nan  # [m/s²] accelerometer, body y left
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -112,6 +118,7 @@ class Logic:
     alt_last_fused_ns: int = 0
     flying: bool = False
     reset_counter: int = 0  # FusionState.reset_counter: +1 when the state jumps
+    resumed: bool = False  # started from a predecessor's note (resume.py), not from nothing
     scale: float = 1.0  # [m per map unit]
     align_yaw: float = 0.0  # [rad] α: map → world yaw
     align_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)  # [m] o
@@ -179,6 +186,8 @@ class FusionFilter:
         self._timeout_ns = round(cfg.vision_lost_timeout_s * 1e9)
         self._alt_hold_ns = round(cfg.altitude_hold_max_s * 1e9)
         self.last_innovation: dict[str, float] = {}
+        # a predecessor's note: an uninitialised filter's first navdata resumes from it (not part of a snapshot)
+        self.pending_resume: FusionNote | None = None
         # reset_counters of visual maps refused by the consistency check (core.py owns it; not part of a
         # snapshot, so a replay after a rewind refuses them too)
         self.refused_maps: set[int] = set()
@@ -261,6 +270,7 @@ class FusionFilter:
         var[m.FLOOR] = cfg.altitude_sigma_m**2
         var[[m.DX, m.DY]] = self.noise.gm_sigma2[[m.DX, m.DY]]
         var[[m.BX, m.BY]] = self.noise.gm_sigma2[[m.BX, m.BY]]
+        var[[m.BAX, m.BAY]] = cfg.accel_bias_sigma_m_s2**2
         self.x = x
         self.P = np.diag(var)
         L = self.logic
@@ -269,12 +279,71 @@ class FusionFilter:
         L.last_nav_ns = s.t_ns
         L.flying = s.flying
 
+    def resume(self, s: NavSample, note: FusionNote) -> None:
+        """Start from a predecessor's note (resume.py) at navdata sample `s` instead of from nothing: its frame
+        (reset_counter, map alignment, scale), its slow states carried over the gap by their models, attitude, yaw
+        (navdata yaw − the note's yaw offset) and velocity from `s`, the position the note's with σ grown by the
+        drift the gap allows (≥ resume_position_sigma_m). Vision is re-acquired through the gate like a lost track."""
+        cfg = self.cfg
+        gap_s = max(note.age_s(s.t_ns), 0.0)
+        x = np.array(note.x, dtype=np.float64)
+        var = np.array(note.var, dtype=np.float64)
+        nz = self.noise
+        for i in (m.DX, m.DY, m.BX, m.BY):  # Gauss-Markov states relax towards 0 and their stationary variance
+            a = math.exp(-gap_s / nz.gm_tau_s[i]) if nz.gm_sigma2[i] > 0.0 else 0.0
+            x[i] *= a
+            var[i] = a * a * var[i] + (1.0 - a * a) * nz.gm_sigma2[i]
+        for i in (m.YAW_OFFSET, m.FLOOR, m.BAX, m.BAY):  # random walks
+            var[i] += nz.rate[i] * gap_s
+        yaw = wrap_angle(s.yaw - x[m.YAW_OFFSET])
+        c, sn = math.cos(yaw), math.sin(yaw)
+        bvx, bvy = s.vx - x[m.BX], s.vy - x[m.BY]  # heading frame, bias removed
+        x[m.VX], x[m.VY] = c * bvx - sn * bvy, sn * bvx + c * bvy
+        x[m.VZ] = 0.0
+        x[m.ROLL], x[m.PITCH], x[m.YAW], x[m.YAW_RATE] = s.roll, s.pitch, yaw, 0.0
+        drift = cfg.resume_drift_speed_m_s * gap_s
+        sig_xy = max(cfg.resume_position_sigma_m, math.sqrt(max(var[m.PX], var[m.PY])) + drift)
+        var[m.PX] = var[m.PY] = sig_xy * sig_xy
+        if s.flying and s.altitude > 0.0 and note.altitude_seen:
+            x[m.PZ] = s.altitude + x[m.FLOOR]
+            var[m.PZ] = cfg.altitude_sigma_m**2 + var[m.FLOOR]
+        else:
+            var[m.PZ] += drift * drift
+        var[[m.VX, m.VY, m.VZ]] = cfg.initial_velocity_sigma_m_s**2
+        var[[m.ROLL, m.PITCH]] = cfg.initial_attitude_sigma_rad**2
+        var[m.YAW] = cfg.navdata_yaw_sigma_rad**2 + var[m.YAW_OFFSET]
+        var[m.YAW_RATE] = 0.1**2
+        self.x = x
+        self.P = np.diag(var)
+        self.P[m.YAW, m.YAW_OFFSET] = self.P[m.YAW_OFFSET, m.YAW] = -var[m.YAW_OFFSET]  # yaw = nav yaw − offset
+        L = self.logic
+        L.initialised = True
+        L.ever_vision = note.map_reset_counter is not None
+        L.tracking = False
+        L.consistent = 0
+        L.rejected = 0
+        L.map_reset_counter = note.map_reset_counter
+        L.reset_counter = note.reset_counter
+        L.scale = note.scale
+        L.align_yaw = note.align_yaw
+        L.align_offset = note.align_offset
+        L.alt_seen = note.altitude_seen
+        L.t_ns = s.t_ns
+        L.last_nav_ns = s.t_ns
+        L.flying = s.flying
+        L.resumed = True
+
     def process_navdata(self, s: NavSample) -> None:
         cfg = self.cfg
         L = self.logic
         L.counters.navdata += 1
         if not L.initialised:
-            self._initialise(s)
+            # The note stays: a late pose may rewind to a snapshot from before this first sample and replay it.
+            note = self.pending_resume
+            if note is not None and 0.0 <= note.age_s(s.t_ns) <= cfg.resume_within_s:
+                self.resume(s, note)
+            else:
+                self._initialise(s)
             return
         self.predict_to(s.t_ns)
         L.flying = s.flying
@@ -307,6 +376,23 @@ class FusionFilter:
             rows_h.append(x[m.VZ])
             rows_r.append(var_v)
             H_rows.append(((m.VZ, 1.0),))
+
+        # Accelerometer (body x/y ≈ heading frame at hover tilts): the thrust is along body z, so it reads the
+        # other forces: z = Rz(−ψ)·(d − drag·v) + b_a (the part of d it cannot see, e.g. an attitude-estimate bias,
+        # goes slowly into b_a).
+        if cfg.navdata_accel and s.flying and math.isfinite(s.ax) and math.isfinite(s.ay):
+            C = self.params.drag_1_s
+            ux, uy = x[m.DX] - C * x[m.VX], x[m.DY] - C * x[m.VY]
+            var_acc = cfg.navdata_accel_sigma_m_s2**2
+            rows_z += [s.ax, s.ay]
+            rows_h += [c * ux + sn * uy + x[m.BAX], -sn * ux + c * uy + x[m.BAY]]
+            rows_r += [var_acc, var_acc]
+            H_rows.append(
+                ((m.VX, -C * c), (m.VY, -C * sn), (m.DX, c), (m.DY, sn), (m.YAW, -sn * ux + c * uy), (m.BAX, 1.0))
+            )
+            H_rows.append(
+                ((m.VX, C * sn), (m.VY, -C * c), (m.DX, -sn), (m.DY, c), (m.YAW, -c * ux - sn * uy), (m.BAY, 1.0))
+            )
 
         # Attitude.
         var_a = cfg.navdata_attitude_sigma_rad**2

@@ -16,6 +16,7 @@ State (world frame z up; indices below), after the paper's 10-D state plus the e
     12   yaw offset       [rad]   navdata yaw − world yaw (the navdata yaw has no fixed zero), random walk
     13   floor            [m]     world z of the altimeter's zero: altitude = z − floor (re-based at floor steps)
     14-15 bx, by          [m/s]   navdata velocity bias, heading frame, Gauss-Markov
+    16-17 ax_b, ay_b      [m/s²]  accelerometer bias (x, y; heading frame ≈ body at hover tilts), random walk
 
 Input: a `Command` of fractions (project signs, schemas/control_command.py) or the firmware's hover (PCMD flag 0).
 
@@ -59,11 +60,11 @@ from services.fusion.config import GRAVITY_M_S2, FusionConfig
 Array = npt.NDArray[np.float64]
 
 PX, PY, PZ, VX, VY, VZ, ROLL, PITCH, YAW, YAW_RATE = range(10)
-DX, DY, YAW_OFFSET, FLOOR, BX, BY = range(10, 16)
-N_STATES: Final = 16
+DX, DY, YAW_OFFSET, FLOOR, BX, BY, BAX, BAY = range(10, 18)
+N_STATES: Final = 18
 STATE_NAMES: Final = (
     "x", "y", "z", "vx", "vy", "vz", "roll", "pitch", "yaw", "yaw_rate",
-    "dx", "dy", "yaw_offset", "floor", "bx", "by",
+    "dx", "dy", "yaw_offset", "floor", "bx", "by", "ax_bias", "ay_bias",
 )  # fmt: skip
 
 
@@ -162,9 +163,9 @@ def references(
 
 
 def step(x: Array, cmd: Command, dt: float, p: ModelParams, F: Array | None = None) -> Array:
-    """The state `dt` seconds later under `cmd` (see module docstring). If `F` (16x16) is given, the Jacobian
+    """The state `dt` seconds later under `cmd` (see module docstring). If `F` (18x18) is given, the Jacobian
     ∂step/∂x is written into it (every entry)."""
-    (px, py, pz, vx, vy, vz, phi, th, psi, r, dx, dy, off, fl, bx, by) = x.tolist()
+    (px, py, pz, vx, vy, vz, phi, th, psi, r, dx, dy, off, fl, bx, by, bax, bay) = x.tolist()
     phi_r, th_r, r_r, vz_r, dref = references(cmd, vx, vy, psi, p)
 
     a_t = math.exp(-dt / p.tau_tilt_s)
@@ -205,6 +206,8 @@ def step(x: Array, cmd: Command, dt: float, p: ModelParams, F: Array | None = No
         fl,
         bx * a_b,
         by * a_b,
+        bax,
+        bay,
     ]
     if F is not None:
         F.fill(0.0)
@@ -245,9 +248,9 @@ def step(x: Array, cmd: Command, dt: float, p: ModelParams, F: Array | None = No
 class ProcessNoise:
     """Discrete process noise: diag(Q) = rate·dt for the random walks, σ²·(1 − a²) for the Gauss-Markov states."""
 
-    rate: Array  # (16,) variance per second of the random-walk states (0 for the Gauss-Markov ones)
-    gm_sigma2: Array  # (16,) stationary variance of the Gauss-Markov states (0 elsewhere)
-    gm_tau_s: Array  # (16,) their correlation times (1 elsewhere, unused)
+    rate: Array  # (18,) variance per second of the random-walk states (0 for the Gauss-Markov ones)
+    gm_sigma2: Array  # (18,) stationary variance of the Gauss-Markov states (0 elsewhere)
+    gm_tau_s: Array  # (18,) their correlation times (1 elsewhere, unused)
 
     @classmethod
     def from_config(cls, cfg: FusionConfig) -> ProcessNoise:
@@ -260,6 +263,7 @@ class ProcessNoise:
         rate[YAW_RATE] = cfg.yaw_rate_process_noise_rad_s_sqrt_s**2
         rate[YAW_OFFSET] = cfg.yaw_offset_process_noise_rad_sqrt_s**2
         rate[FLOOR] = cfg.floor_process_noise_m_sqrt_s**2
+        rate[[BAX, BAY]] = cfg.accel_bias_process_noise_m_s2_sqrt_s**2
         sig2 = np.zeros(N_STATES)
         tau = np.ones(N_STATES)
         if cfg.disturbance_states:

@@ -8,6 +8,10 @@ Threads:
   publishes `fusion/state` every 1/publish_rate_hz (≥ 30 Hz, default 50) with the state predicted to now +
   horizon, once the filter has navdata. Every `STATUS_PERIOD_S` it logs the counters and measured input ages.
 Liveliness: the bus session's token `alive/fusion`.
+
+Restarts (resume.py): with a resume file the worker keeps a note of the estimate (every `NOTE_PERIOD_S`, once a
+visual map was used) and a clean stop removes it; a process started while a fresh note lies there (its
+predecessor was killed) resumes from it instead of starting a new world.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Final
 
 from dronestab.runner import run_until_stopped
@@ -28,6 +33,7 @@ from schemas.navdata import Navdata
 from schemas.vision_pose import VisionPose
 from services.fusion.config import FusionConfig
 from services.fusion.core import FusionCore
+from services.fusion.resume import NOTE_PERIOD_S, read_note, remove_note, write_note
 
 log = logging.getLogger(__name__)
 
@@ -40,14 +46,26 @@ STATUS_PERIOD_S: Final = 5.0  # [s] between status log lines
 class FusionService:
     """Runs one FusionCore on the bus. `clock_ns` is the bus clock (time.time_ns)."""
 
-    def __init__(self, cfg: FusionConfig, bus: object, clock_ns: Callable[[], int] = time.time_ns) -> None:
+    def __init__(
+        self,
+        cfg: FusionConfig,
+        bus: object,
+        clock_ns: Callable[[], int] = time.time_ns,
+        resume_file: Path | None = None,
+    ) -> None:
         from dronestab.bus import Bus  # local: keeps the core importable without zenoh
 
         assert isinstance(bus, Bus)
         self.cfg = cfg
         self.bus = bus
         self.now_ns = clock_ns
-        self.core = FusionCore(cfg)
+        self._resume_file = resume_file
+        note = read_note(resume_file) if resume_file is not None else None
+        if note is not None:
+            log.info("found the previous fusion process's note (state %.2f s old): resuming from it if the first "
+                     "navdata comes within %.1f s of it", note.age_s(clock_ns()), cfg.resume_within_s)  # fmt: skip
+        self.core = FusionCore(cfg, resume=note)
+        self._next_note = 0.0
         self.published = 0
         self.dropped = 0
         self.stopped = threading.Event()
@@ -72,6 +90,21 @@ class FusionService:
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(timeout=2.0)
+        if self._resume_file is not None:  # a clean stop: nothing for a next process to resume
+            remove_note(self._resume_file)
+
+    def _keep_note(self, now: float) -> None:
+        if self._resume_file is None or now < self._next_note:
+            return
+        self._next_note = now + NOTE_PERIOD_S
+        note = self.core.note(self.now_ns())
+        if note is None:
+            return
+        try:
+            write_note(self._resume_file, note)
+        except OSError as exc:
+            log.warning("cannot write the resume note %s: %s", self._resume_file, exc)
+            self._resume_file = None
 
     def _handle(self, kind: str, msg: Message, receipt_ns: int) -> None:
         assert isinstance(msg, Navdata | VisionPose | ControlCommand), kind
@@ -96,6 +129,7 @@ class FusionService:
                     if self.core.initialised:
                         self._pub.put(self.core.state_at(self.now_ns()))
                         self.published += 1
+                        self._keep_note(now)
                 if now >= next_status:
                     next_status = now + STATUS_PERIOD_S
                     log.info("fusion: %s, published %d, dropped %d", self.core.status(), self.published, self.dropped)
@@ -106,8 +140,12 @@ class FusionService:
 
 
 def run_fusion(
-    cfg: FusionConfig, bus: object, duration_s: float | None = None, stop: threading.Event | None = None
+    cfg: FusionConfig,
+    bus: object,
+    duration_s: float | None = None,
+    stop: threading.Event | None = None,
+    resume_file: Path | None = None,
 ) -> int:
     """Run until `stop` is set, the duration ends, or the worker dies; 0 on a clean stop."""
-    svc = FusionService(cfg, bus)
+    svc = FusionService(cfg, bus, resume_file=resume_file)
     return run_until_stopped(svc, duration_s, stop)

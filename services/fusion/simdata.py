@@ -322,7 +322,7 @@ def simulate(
         trpy.append((tr.roll_rad, tr.pitch_rad, tr.yaw_rad))
         tq.append(tr.q_world_body)
         if step_i % demo_every == 0:
-            nav = _navdata(model, t, step_i)
+            nav = _navdata(model, t, step_i, full=navdata_rate == "full")
             if nav is not None:
                 events.append((sim_ns(t), "navdata", nav))
         if takeoff_done is None and t > 30.0:
@@ -343,10 +343,11 @@ def simulate(
 
 
 _NAV_TAGS = (OptionTag.DEMO, OptionTag.TIME)
+_FULL_TAGS = (*_NAV_TAGS, OptionTag.PHYS_MEASURES)  # full mode also carries the raw sensors (the accelerometer)
 
 
-def _navdata(model: SimModel, t: float, seq: int) -> Navdata | None:
-    options = [o for tag in _NAV_TAGS if (o := model.option(tag, t)) is not None]
+def _navdata(model: SimModel, t: float, seq: int, full: bool = True) -> Navdata | None:
+    options = [o for tag in (_FULL_TAGS if full else _NAV_TAGS) if (o := model.option(tag, t)) is not None]
     packet = nd.parse_packet(nd.build_packet(int(model.state_bits(t)), seq, 0, options))
     values = model.drone.navdata_values()
     t_sample = sim_ns(values.t_sample_s)

@@ -23,12 +23,20 @@ def test_the_closed_loop_holds_after_a_push_and_the_filter_follows_it() -> None:
 
 
 def test_reacquiring_vision_through_an_inflated_update_shortens_the_filters_error_after_a_burst() -> None:
-    """Seed 1: the oracle drops ~11 frames right after the push; on navdata alone the estimate runs 7–10 cm from
-    the truth, and the returning poses are all outside the gate. With `reacquire_inflated` the agreeing poses are
-    taken back after `reacquire_frames`, without it only by the re-base after `vision_reset_frames` (measured:
-    filter RMS 33 mm against 46 mm over the 5 s after the push)."""
-    on = run_hold(1, InprocessOptions(duration_s=5.0, fusion=FusionConfig(reacquire_inflated=True)))
-    off = run_hold(1, InprocessOptions(duration_s=5.0, fusion=FusionConfig(reacquire_inflated=False)))
+    """Seed 1: the oracle drops ~11 frames right after the push. Without the accelerometer (navdata_accel off, e.g.
+    demo-mode navdata) the estimate runs 7–10 cm from the truth on navdata alone and the returning poses are all
+    outside the gate: with `reacquire_inflated` the agreeing poses are taken back after `reacquire_frames`, without
+    it only by the re-base after `vision_reset_frames` (measured: filter RMS 33 mm against 46 mm over the 5 s after
+    the push). With the accelerometer the hand's force is measured, the estimate stays inside the gate through the
+    burst and neither rule is needed (31 mm, hold RMS 69 mm against 78 mm)."""
+    on = run_hold(
+        1, InprocessOptions(duration_s=5.0, fusion=FusionConfig(reacquire_inflated=True, navdata_accel=False))
+    )
+    off = run_hold(
+        1, InprocessOptions(duration_s=5.0, fusion=FusionConfig(reacquire_inflated=False, navdata_accel=False))
+    )
     assert on.ok and off.ok
     assert on.filter_rms_m < 0.8 * off.filter_rms_m, (on.filter_rms_m, off.filter_rms_m)
     assert on.rms_m < off.rms_m
+    acc = run_hold(1, InprocessOptions(duration_s=5.0))
+    assert acc.ok and acc.filter_rms_m <= on.filter_rms_m and acc.rms_m < 0.95 * on.rms_m, (acc.filter_rms_m, acc.rms_m)
