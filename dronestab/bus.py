@@ -240,6 +240,9 @@ class Bus:
         self._closables: list[object] = []
         self._closed = False
         self._token = session.liveliness().declare_token(topics.alive_key(drone_id, service))
+        self.started_ns = now_ns()
+        since = topics.alive_since_key(drone_id, service, self.started_ns, HOST, os.getpid())
+        self._closables.append(session.liveliness().declare_token(since))
         self._ops_pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix=f"{service}-ops")
 
     @classmethod
@@ -393,32 +396,55 @@ class Bus:
         )
 
     # --- liveliness ----------------------------------------------------------------------------------------
-    def alive_services(self, timeout_s: float = 1.0) -> set[str]:
-        """Which services of this drone hold a liveliness token right now."""
-        prefix = topics.alive_key(self.drone_id, "")
-        names: set[str] = set()
+    def _liveliness_keys(self, keyexpr: str, timeout_s: float, enough: Callable[[set[str]], bool]) -> set[str]:
+        """Keys of the liveliness tokens matching `keyexpr`, asked again (50 ms apart, until `timeout_s`) while the
+        answer is not `enough`: a liveliness query now and then comes back without a token that a liveliness
+        subscriber already saw (zenoh 1.10, clients behind a router; seen in CI and in test_bus)."""
+        keys: set[str] = set()
         deadline = time.monotonic() + timeout_s
-        # A liveliness query now and then comes back with this session's own token only (seen in CI with zenoh
-        # 1.10, a client behind the router, while a liveliness subscriber saw the other token): ask again, bounded.
-        for _ in range(3):
+        while True:
             left = deadline - time.monotonic()
             if left <= 0:
-                break
-            for reply in self.session.liveliness().get(topics.alive_key(self.drone_id, "*"), timeout=left):
+                return keys
+            for reply in self.session.liveliness().get(keyexpr, timeout=left):
                 if reply.ok is not None:
-                    names.add(str(reply.ok.key_expr)[len(prefix) :])
-            if names - {self.service}:
-                break
-        return names
+                    keys.add(str(reply.ok.key_expr))
+            if enough(keys) or deadline - time.monotonic() <= 0.05:
+                return keys
+            time.sleep(0.05)
+
+    def alive_services(self, timeout_s: float = 1.0) -> set[str]:
+        """Which services of this drone hold a liveliness token right now (waits up to `timeout_s` when no other
+        service than this one answers)."""
+        prefix = topics.alive_key(self.drone_id, "")
+
+        def names(keys: set[str]) -> set[str]:
+            return {k[len(prefix) :] for k in keys}
+
+        return names(self._liveliness_keys(topics.alive_key(self.drone_id, "*"), timeout_s,
+                                           lambda k: bool(names(k) - {self.service})))  # fmt: skip
+
+    def service_starts(self, timeout_s: float = 1.0, expect: set[str] | None = None) -> dict[str, topics.ServiceStart]:
+        """When and where each alive service of this drone started (the newest start per name); asks again until
+        every name of `expect` has one, or `timeout_s`."""
+
+        def parse(keys: set[str]) -> dict[str, topics.ServiceStart]:
+            out: dict[str, topics.ServiceStart] = {}
+            for k in keys:
+                st = topics.parse_alive_since_key(self.drone_id, k)
+                if st is not None and (st.service not in out or st.started_ns > out[st.service].started_ns):
+                    out[st.service] = st
+            return out
+
+        want = expect or set()
+        keys = self._liveliness_keys(topics.key(self.drone_id, "alive/*/*/*/*"), timeout_s,
+                                     lambda k: want <= set(parse(k)))  # fmt: skip
+        return parse(keys)
 
     def publishers(self, timeout_s: float = 1.0) -> list[topics.PublisherToken]:
         """Every typed publisher of this drone on the bus now (the graph's liveliness tokens), sorted."""
-        found: set[topics.PublisherToken] = set()
-        for reply in self.session.liveliness().get(topics.graph_query(self.drone_id), timeout=timeout_s):
-            if reply.ok is not None:
-                tok = topics.parse_graph_key(self.drone_id, str(reply.ok.key_expr))
-                if tok is not None:
-                    found.add(tok)
+        keys = self._liveliness_keys(topics.graph_query(self.drone_id), timeout_s, bool)
+        found = {t for k in keys if (t := topics.parse_graph_key(self.drone_id, k)) is not None}
         return sorted(found, key=lambda t: (t.topic, t.service, t.host, t.pid))
 
     def wait_alive(self, service: str, timeout_s: float) -> bool:

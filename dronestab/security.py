@@ -156,7 +156,7 @@ def access_control(grants: dict[str, Grant] | None = None) -> dict[str, Any]:
     validate_grants(grants)
     everything = [f"{topics.PREFIX}/**"]
     ops_all = [f"{topics.PREFIX}/*/ops/*"]
-    alive_all = [f"{topics.PREFIX}/*/alive/*", f"{topics.PREFIX}/*/{topics.GRAPH}/**"]  # + the publisher graph
+    alive_all = [f"{topics.PREFIX}/*/alive/**", f"{topics.PREFIX}/*/{topics.GRAPH}/**"]  # + start tokens, graph
     rules: list[dict[str, Any]] = [
         _rule("read", ["declare_subscriber"], everything, ["ingress", "egress"]),
         _rule("deliver", ["put", "delete"], everything, ["egress"]),
@@ -182,8 +182,8 @@ def access_control(grants: dict[str, Grant] | None = None) -> dict[str, Any]:
             rules.append(_rule(f"{role}-ask", ["query"], keys, ["ingress"]))
             mine.append(f"{role}-ask")
         if g.alive:
-            rules.append(_rule(f"{role}-alive", ["liveliness_token"], _keys(tuple(f"alive/{a}" for a in g.alive)),
-                               ["ingress"]))  # fmt: skip
+            names = tuple(f"alive/{a}" for a in g.alive) + tuple(f"alive/{a}/*/*/*" for a in g.alive)  # + start
+            rules.append(_rule(f"{role}-alive", ["liveliness_token"], _keys(names), ["ingress"]))
             mine.append(f"{role}-alive")
         if g.alive and g.publish:  # publisher-graph tokens: under its own names, for the topics it may publish only
             graph = tuple(f"{topics.GRAPH}/{a}/*/*/*/{t}" for a in g.alive for t in g.publish)

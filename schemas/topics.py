@@ -84,6 +84,31 @@ def alive_key(drone_id: str, service: str) -> str:
     return key(drone_id, f"alive/{service}")
 
 
+def alive_since_key(drone_id: str, service: str, started_ns: int, host: str, pid: int) -> str:
+    """Key of a service's second liveliness token, `alive/<service>/<started_ns>/<host>/<pid>`: when and where it
+    started (a token has no payload; `alive` reads them, `alive/*` queries do not match them)."""
+    return key(drone_id, f"alive/{service}/{started_ns}/{_CHUNK_BAD.sub('_', host) or '_'}/{pid}")
+
+
+@dataclass(frozen=True)
+class ServiceStart:
+    """A service's start, read back from its alive-since key."""
+
+    service: str
+    started_ns: int  # [ns] bus clock (wall time)
+    host: str
+    pid: int
+
+
+def parse_alive_since_key(drone_id: str, full_key: str) -> ServiceStart | None:
+    """The start an alive-since key describes, or None if the key is not one."""
+    head = key(drone_id, "alive/")
+    parts = full_key[len(head) :].split("/") if full_key.startswith(head) else []
+    if len(parts) != 4 or not parts[1].isdigit() or not parts[3].isdigit():
+        return None
+    return ServiceStart(parts[0], int(parts[1]), parts[2], int(parts[3]))
+
+
 # The publisher graph (what rmw_zenoh does for ROS 2, simplified): every typed publisher holds a liveliness token
 # `dronestab/<id>/graph/<service>/<host>/<pid>/<Type>/<topic>`, so `bus list` names who publishes a key, on which
 # host and with which type, from the bus itself; the token vanishes with the publisher's session (lease).

@@ -285,19 +285,33 @@ def run_alive(bus: Bus, out: TextIO, *, watch_s: float = 0.0, stop: threading.Ev
         with lock:
             events.append((str(sample.key_expr)[len(prefix) :], sample.kind == zenoh.SampleKind.PUT, now_ns()))
 
+    starts: collections.deque[topics.ServiceStart] = collections.deque()
+
+    def on_start(sample: zenoh.Sample) -> None:
+        st = topics.parse_alive_since_key(bus.drone_id, str(sample.key_expr))
+        if st is not None and sample.kind == zenoh.SampleKind.PUT:
+            with lock:
+                starts.append(st)
+
     sub = bus.session.liveliness().declare_subscriber(topics.alive_key(bus.drone_id, "*"), on_token)
+    sub_starts = bus.session.liveliness().declare_subscriber(topics.key(bus.drone_id, "alive/*/*/*/*"), on_start)
     try:
-        tracker.seed(bus.alive_services(timeout_s=1.0), now_ns())
+        alive = bus.alive_services(timeout_s=1.0)
+        tracker.seed(alive, now_ns(), bus.service_starts(timeout_s=1.0, expect=alive - {bus.service}))
         deadline = time.monotonic() + watch_s
 
         def pump() -> None:
             with lock:
                 batch = list(events)
                 events.clear()
+                new_starts = list(starts)
+                starts.clear()
             for name, up, t_ns in batch:
                 line = tracker.on_token(name, up, t_ns)
                 if line is not None and watch_s > 0:
                     _emit(out, line)
+            for st in new_starts:
+                tracker.on_start(st)
 
         pump()
         if watch_s > 0:
@@ -308,8 +322,9 @@ def run_alive(bus: Bus, out: TextIO, *, watch_s: float = 0.0, stop: threading.Ev
         pump()
     finally:
         sub.undeclare()
+        sub_starts.undeclare()
     _emit(out, f"drone {bus.drone_id}: liveliness tokens alive/<service>")
     _emit(out, tracker.table(now_ns()))
     if watch_s <= 0:
-        _emit(out, "(start times are unknown to the bus; `alive --watch S` counts restarts seen while watching)")
+        _emit(out, "(since: from each service's start token; `alive --watch S` counts restarts seen while watching)")
     return 0 if any(s.up for s in tracker.services.values()) else 1

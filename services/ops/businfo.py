@@ -26,7 +26,7 @@ import time
 import types
 import typing
 from collections import deque
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 
 import msgspec
 
@@ -438,8 +438,10 @@ class ServiceLife:
 
     name: str
     up: bool
-    since_ns: int | None  # [ns] bus clock when it last appeared; None: it was already up when the watch began
+    since_ns: int | None  # [ns] bus clock when it last appeared or started; None: unknown (up before the watch, and
+    # no start token: a session of an older version)
     first_seen_ns: int  # [ns] when the watch first saw it
+    where: str = ""  # host[pid] from its start token
     appearances: int = 1
     disappearances: int = 0
     down_since_ns: int | None = None
@@ -452,20 +454,29 @@ class ServiceLife:
 
 class AliveTracker:
     """Turns liveliness events into per-service state. `started_ns`: when the watch began (bus clock). Services
-    `seed`ed from the first liveliness query were already up: their start time is unknown (Zenoh liveliness tokens
-    carry no payload and no dronestab message carries a start time); the supervisor logs restarts but does not
-    publish them, so restarts are the disappear/reappear cycles seen while watching."""
+    `seed`ed from the first liveliness query were already up: their start time and host come from their start
+    tokens (`alive/<service>/<started_ns>/<host>/<pid>`, dronestab/bus.py); the supervisor logs restarts but does
+    not publish them, so restarts are the disappear/reappear cycles seen while watching."""
 
     def __init__(self, started_ns: int, own: str = "") -> None:
         self.started_ns = started_ns
         self.own = own
         self.services: dict[str, ServiceLife] = {}
 
-    def seed(self, names: Iterable[str], t_ns: int) -> None:
-        """Services alive when the watch began (from a liveliness query)."""
+    def seed(self, names: Iterable[str], t_ns: int, starts: Mapping[str, topics.ServiceStart] | None = None) -> None:
+        """Services alive when the watch began (from a liveliness query), with their start tokens if any."""
+        starts = starts or {}
         for name in names:
             if name != self.own and name not in self.services:
-                self.services[name] = ServiceLife(name, True, None, t_ns)
+                st = starts.get(name)
+                where = f"{st.host}[{st.pid}]" if st else ""
+                self.services[name] = ServiceLife(name, True, st.started_ns if st else None, t_ns, where=where)
+
+    def on_start(self, st: topics.ServiceStart) -> None:
+        """A start token appeared (a service started or restarted while watching): its host and pid."""
+        s = self.services.get(st.service)
+        if s is not None and (s.since_ns is None or st.started_ns >= s.since_ns - 10**9):
+            s.where = f"{st.host}[{st.pid}]"
 
     def on_token(self, name: str, up: bool, t_ns: int) -> str | None:
         """A token appeared (up) or vanished; returns a line describing the change (None if nothing changed)."""
@@ -494,7 +505,7 @@ class AliveTracker:
             return "no dronestab service is alive on the bus"
         watched_s = (now_ns - self.started_ns) * 1e-9
         watched = f" (watched {watched_s:.1f} s)" if watched_s >= 0.5 else ""
-        lines = [f"{'service':<14} {'state':<5} {'since':<36} restarts seen{watched}"]
+        lines = [f"{'service':<14} {'state':<5} {'since':<36} {'host[pid]':<24} restarts seen{watched}"]
         for name in sorted(self.services):
             s = self.services[name]
             if not s.up:
@@ -504,7 +515,7 @@ class AliveTracker:
                 since = f"before {_clock(self.started_ns)} (start unknown)"
             else:
                 since = f"{_clock(s.since_ns)} ({(now_ns - s.since_ns) * 1e-9:.1f} s ago)"
-            lines.append(f"{name:<14} {'up' if s.up else 'DOWN':<5} {since:<36} {s.restarts_seen}")
+            lines.append(f"{name:<14} {'up' if s.up else 'DOWN':<5} {since:<36} {s.where or '?':<24} {s.restarts_seen}")
         return "\n".join(lines)
 
 

@@ -129,6 +129,9 @@ def test_alive_lists_the_running_services(stack: str) -> None:
     rows = {ln.split()[0]: ln for ln in r.stdout.splitlines()[2:] if ln.strip() and not ln.startswith("(")}
     assert {"link", "fusion"} <= set(rows), r.stdout
     assert rows["link"].split()[1] == "up"
+    assert "start unknown" not in rows["link"] and " s ago)" in rows["link"]  # from the link's start token
+    host = topics.graph_key("x", "s", socket.gethostname(), 1, "T", "t").split("/")[4]
+    assert re.search(rf" {re.escape(host)}\[\d+\] ", rows["fusion"]), rows["fusion"]  # host[pid]
     assert not any(name.startswith("alive-") for name in rows)  # not itself
 
 

@@ -208,7 +208,15 @@ def test_alive_tracker_counts_restarts_and_knows_what_it_cannot() -> None:
     assert "start unknown" not in row["link"]
     tr2 = AliveTracker(started_ns=s)
     tr2.seed({"link"}, s)
-    assert "start unknown" in tr2.table(s)
+    assert "start unknown" in tr2.table(s)  # no start token (an older session)
+    tr3 = AliveTracker(started_ns=s)
+    tr3.seed({"link", "fusion"}, s, {"link": topics.ServiceStart("link", s - 5 * 10**9, "pc1", 77)})
+    row3 = {ln.split()[0]: ln for ln in tr3.table(s).splitlines()[1:]}
+    assert "5.0 s ago" in row3["link"] and "pc1[77]" in row3["link"] and "start unknown" in row3["fusion"]
+    tr3.on_token("link", False, s + 10**9)
+    tr3.on_token("link", True, s + 2 * 10**9)
+    tr3.on_start(topics.ServiceStart("link", s + 2 * 10**9 - 10**8, "pc1", 78))  # the restarted process
+    assert "pc1[78]" in tr3.table(s + 3 * 10**9)
     assert AliveTracker(started_ns=s).table(s) == "no dronestab service is alive on the bus"
 
 
@@ -236,3 +244,7 @@ def test_graph_keys_round_trip_and_reject_others() -> None:
     assert topics.parse_graph_key("d3", k) is None  # another drone's
     assert topics.parse_graph_key("d2", "dronestab/d2/graph/vision/h/notapid/T/x") is None
     assert topics.parse_graph_key("d2", "dronestab/d2/graph/vision/h/1/T") is None  # no topic
+    since = topics.alive_since_key("d2", "ctl-7", 1234, "host a", 9)
+    assert since == "dronestab/d2/alive/ctl-7/1234/host_a/9"
+    assert topics.parse_alive_since_key("d2", since) == topics.ServiceStart("ctl-7", 1234, "host_a", 9)
+    assert topics.parse_alive_since_key("d2", topics.alive_key("d2", "link")) is None  # the plain token
