@@ -34,7 +34,11 @@ CLIMB_S = 2.0  # [s] after the take-off reply, the firmware's climb settles
 SETTLE_S = 4.0  # [s] hold before the push
 INIT_ATTEMPTS = 3  # map initialisations tried before the mission gives up
 INIT_RETRY_PAUSE_S = 1.0  # [s] between two init attempts (the drone settles, a stale state passes)
-INIT_BASELINE_GROWTH_M = 0.10  # [m] after n failed manoeuvres the next flies (n + 1) x this sideways (paper: 10 cm)
+# [m] after n failed manoeuvres the next flies 10 cm + n x this sideways (10, 30, 50 cm; paper: 10 cm). A far scene
+# needs it: gymnasium (~10 m), ideal motion, rotation prior: 20 cm 1-2 of 8 seeds initialise, 30 cm 3 of 8, 50 cm 6
+# of 8. 50 cm stays well inside the geofence (3 m radius).
+INIT_BASELINE_GROWTH_M = 0.20
+INIT_BASELINE_FIRST_M = 0.10  # [m] the control's default sideways move, which the first manoeuvre flies
 HOLD_RETRY_S = 10.0  # [s] how long a refused hold is asked again after the map initialisation
 VISION_USED_WAIT_S = 5.0  # [s] after the map is made, how long fusion may take to use the visual pose
 TAKEOFF_ATTEMPTS = 3  # take-off asked again while the link reports no navdata yet (a loaded machine at start)
@@ -81,8 +85,8 @@ def init_map(bus: Any, on_reply: Callable[[OpsReply], None], attempts: int = INI
         if i:
             time.sleep(INIT_RETRY_PAUSE_S)  # a refusal is instant (e.g. a state a moment old): let it pass
         # After a manoeuvre that failed (too little parallax in a far scene, too few points tracked), fly a longer
-        # baseline: 1, 2, 3 x the control's default sideways move.
-        baseline = None if failed == 0 else INIT_BASELINE_GROWTH_M * (failed + 1)
+        # baseline: 10, 30, 50 cm.
+        baseline = None if failed == 0 else INIT_BASELINE_FIRST_M + INIT_BASELINE_GROWTH_M * failed
         reply: OpsReply = bus.request(
             "init", OpsRequest(verb="init", baseline_m=baseline, timeout_s=40.0, requester=bus.service), timeout_s=41.0
         )

@@ -36,6 +36,11 @@ Gauge. A monocular map has 7 gauge freedoms (pose 6 + scale 1):
   adjustable keyframe left, at the distance from keyframe 0 the map gives it at that moment: the map keeps the scale
   it had (every solve holds the current distance), it is not re-derived from the images.
 
+Rotation priors. An adjustable keyframe with a `rotation_prior` (R_world_cam, sigma: the navdata attitude at the
+second init keyframe) gets a `PoseRotationPrior3D` on its rotation: two views of a far scene leave a valley between
+a small rotation and the translation's direction, and the images alone settle in it where their small systematic
+track errors put them (gymnasium, 20 cm: 2-7 deg off the true direction from a start 0.4-1.7 deg off).
+
 After the solve, `cull_outliers` drops observations reprojecting worse than `cull_sigmas` level sigmas and marks
 points bad that lie behind a camera observing them, lost their source observation, or kept fewer than
 `min_observations` observations; bad points are removed from the map.
@@ -248,6 +253,10 @@ def _build_graph(
         cam = gtsam.PinholeCameraCal3_S2(pose3(m.keyframes[k].T_world_cam), _CAL)
         for r in held_rows.tolist():
             graph.add(gtsam.TriangulationFactorCal3_S2(cam, prob.m_xy[r], models[int(idx[r])], int(pkeys[r])))
+    for k in sorted(prob.adjustable):
+        rp = m.keyframes[k].rotation_prior
+        if rp is not None:
+            graph.add(gtsam.PoseRotationPrior3D(X(k), gtsam.Rot3(rp[0]), gtsam.noiseModel.Isotropic.Sigma(3, rp[1])))
     if scale_pair is not None:
         a, b, d = scale_pair
         nm = gtsam.noiseModel.Isotropic.Sigma(1, config.scale_sigma_rel * d)

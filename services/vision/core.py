@@ -398,7 +398,10 @@ class TrackerCore:
                     # its z is the altimeter's, which the mapper uses to fix the scale when the move climbed.
                     t = rot_z(-self._yaw1) @ d
                     baseline, how = float(np.linalg.norm(d)), f"the filter's displacement, {d[2] * 100:+.1f} cm up"
-            c = self._candidate(make_pose(self.gravity_rotation(), t), "init2")
+            # Its rotation: the navdata attitude now, with the filter's yaw change since keyframe 1 (the map's yaw is
+            # 0 there): the mapper's rotation prior between the keyframes (InitConfig.rotation_prior_sigma_deg).
+            dyaw = self._fusion.state.yaw - self._yaw1 if self._fusion is not None else 0.0
+            c = self._candidate(make_pose(rot_z(dyaw) @ self.gravity_rotation(), t), "init2")
             assert c is not None
             self._in_flight = None
             self.state = "waiting_init"

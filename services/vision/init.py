@@ -10,7 +10,9 @@ Procedure (the paper: the operator presses "init", the drone moves 10 cm to the 
    (`ambiguous_tracks`: repeated texture such as a radiator's fins, where LK and its forward-backward check lock one
    period off, and edges), unproject both ends to undistorted normalised coordinates (`camera.unproject`, any lens
    model; the second camera may differ, e.g. EuRoC cam1), then both models with RANSAC (identity K, the threshold
-   scaled from pixels by the local focal length): the five-point essential matrix and a homography. As in ORB-SLAM,
+   scaled from pixels by the local focal length): the five-point essential matrix — or, given the navdata's relative
+   rotation (`rotation_prior_cam2_cam1`), the essential matrix with that rotation known (known_rotation.py; keyframe
+   2 keeps it as a soft prior through the bundle adjustment) — and a homography. As in ORB-SLAM,
    the homography is chosen when S_H / (S_H + S_E) > `homography_ratio` (a plane, the essential matrix's degenerate
    case; PTAM initialises from a homography always). The chosen model's decompositions are ranked by cheirality;
    a motion prior (the filter's direction of the move, keyframe-1 camera frame) rejects solutions farther than
@@ -47,9 +49,11 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from services.vision import known_rotation
 from services.vision.bundle import BundleResult, global_bundle_adjust, unproject_with_scale
 from services.vision.epipolar import parallax_deg, reprojection_px, triangulate
 from services.vision.features import Corners, build_pyramid, detect_fast, half_sample, scene_fast_threshold
+from services.vision.known_rotation import KnownRotationPose
 from services.vision.map import Camera, Keyframe, Map, new_keyframe
 from services.vision.mapper_config import BundleConfig, InitConfig
 from services.vision.se3 import exp_so3, hat, inverse, make_pose
@@ -284,10 +288,13 @@ def _sampson(R: FloatArray, t: FloatArray, h1: FloatArray, h2: FloatArray) -> Fl
     return out
 
 
-def direction_sigma_deg(R: FloatArray, t: FloatArray, xy1: FloatArray, xy2: FloatArray) -> float:
+def direction_sigma_deg(
+    R: FloatArray, t: FloatArray, xy1: FloatArray, xy2: FloatArray, rotation_sigma_rad: float = math.inf
+) -> float:
     """How well the correspondences fix the translation direction: the largest 1-sigma axis [deg] of its marginal
-    covariance under the epipolar (Sampson) residuals, rotation free (a first-order estimate, the residuals' own
-    RMS as the noise). Far scenes leave it large: a small rotation absorbs most of a sideways move."""
+    covariance under the epipolar (Sampson) residuals (a first-order estimate, the residuals' own RMS as the noise),
+    the rotation free or, with `rotation_sigma_rad` finite, held by a prior of that 1 sigma per axis. Far scenes
+    leave it large without the prior: a small rotation absorbs most of a sideways move."""
     h1, h2 = np.c_[xy1, np.ones(len(xy1))], np.c_[xy2, np.ones(len(xy2))]
     tu = t / float(np.linalg.norm(t))
     a = np.array([1.0, 0.0, 0.0]) if abs(tu[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
@@ -307,8 +314,11 @@ def direction_sigma_deg(R: FloatArray, t: FloatArray, xy1: FloatArray, xy2: Floa
         d[k] = eps
         J[:, k] = (resid(d) - resid(-d)) / (2 * eps)
     sigma2 = float(np.mean(r0**2))
+    info = J.T @ J / sigma2
+    if math.isfinite(rotation_sigma_rad) and rotation_sigma_rad > 0:
+        info[:3, :3] += np.eye(3) / rotation_sigma_rad**2
     try:
-        cov = np.linalg.inv(J.T @ J) * sigma2
+        cov = np.linalg.inv(info)
     except np.linalg.LinAlgError:
         return math.inf
     ev = np.linalg.eigvalsh(cov[3:, 3:])
@@ -347,6 +357,7 @@ class InitResult:
     median_parallax_deg: float = math.nan
     rotation_only_residual_deg: float = math.nan  # median residual angle of the best pure rotation
     essential_residual_px: float = math.nan  # median Sampson distance of the essential-matrix inliers
+    rotation_change_deg: float = math.nan  # the images' rotation vs the rotation prior's (nan: no rotation prior)
     ba: BundleResult | None = None
     time_ms: float = 0.0
     stages_ms: dict[str, float] = field(default_factory=dict)
@@ -375,6 +386,7 @@ class Initialiser:
         )
         self._start: _Start | None = None
         self._tri: tuple[FloatArray, FloatArray, FloatArray] | None = None  # (uv1, uv2, p_cam1) of the last geometry
+        self._R_prior: FloatArray | None = None  # the last finish's rotation prior (R_cam2_cam1), for the BA
 
     @property
     def started(self) -> bool:
@@ -431,6 +443,7 @@ class Initialiser:
         baseline_m: float = 0.1,
         *,
         motion_prior_cam1: npt.ArrayLike | None = None,
+        rotation_prior_cam2_cam1: npt.ArrayLike | None = None,
         frame_number: int = 0,
         t_sample_ns: int = 0,
     ) -> InitResult:
@@ -439,7 +452,12 @@ class Initialiser:
         `motion_prior_cam1`: the direction of keyframe 2's centre in keyframe 1's camera frame as another sensor
         (the filter) saw it, trusted to ~30 deg. Solutions farther than `InitConfig.max_prior_angle_deg` from it are
         not used (the other model's agreeing solution is tried; if none agrees, the init fails saying so), and a
-        smaller median parallax (`min_median_parallax_prior_deg`) is accepted."""
+        smaller median parallax (`min_median_parallax_prior_deg`) is accepted.
+
+        `rotation_prior_cam2_cam1`: keyframe 2's rotation relative to keyframe 1 (x2 = R x1 + t) as the navdata
+        attitude saw it, trusted to `InitConfig.rotation_prior_sigma_deg`: the essential matrix is then estimated
+        with that rotation known (known_rotation.py: a 2-point RANSAC for the translation and a joint refinement)
+        instead of by the five-point algorithm, and the rotation prior counts in the direction's uncertainty."""
         t0 = time.perf_counter()
         s = self._require()
         cam2 = camera2 or s.camera
@@ -454,6 +472,13 @@ class Initialiser:
             if not (np.all(np.isfinite(prior)) and nrm > 1e-9):
                 raise ValueError(f"motion_prior_cam1 = {prior} must be a finite non-zero direction")
             prior = prior / nrm
+        R_prior: FloatArray | None = None
+        if rotation_prior_cam2_cam1 is not None and self.config.rotation_prior_sigma_deg > 0:
+            try:
+                R_prior = _rotation(rotation_prior_cam2_cam1)
+            except ValueError as e:
+                raise ValueError(f"rotation_prior_cam2_cam1: {e}".replace("R_world_cam1 ", "")) from None
+        self._R_prior = R_prior
         stages: dict[str, float] = {}
         idx = np.flatnonzero(s.alive)
         uv2_all, ok = track_lk(s.prev, kf2_image, s.cur[idx], self.config)
@@ -464,7 +489,7 @@ class Initialiser:
         amb = ambiguous_tracks(s.image, kf2_image, uv1, uv2, self.config)
         uv1, uv2 = uv1[~amb], uv2[~amb]
         stages["ambiguity"] = (time.perf_counter() - t1) * 1e3
-        res = self._geometry(uv1, uv2, s.camera, cam2, baseline_m, prior)
+        res = self._geometry(uv1, uv2, s.camera, cam2, baseline_m, prior, R_prior)
         res.n_ambiguous = int(amb.sum())
         res.stages_ms = stages
         if res.ok:
@@ -487,6 +512,7 @@ class Initialiser:
         cam2: Camera,
         baseline: float,
         prior: FloatArray | None = None,
+        R_prior: FloatArray | None = None,
     ) -> InitResult:
         cfg = self.config
         res = InitResult(ok=False, n_tracked=len(uv1))
@@ -502,9 +528,26 @@ class Initialiser:
             return res
         f_eff = 1.0 / float(np.median(np.r_[s1[good], s2[good]]))  # [px per normalised unit]
         thr = cfg.ransac_threshold_px / f_eff
-        E, mask = cv2.findEssentialMat(
-            xy1, xy2, np.eye(3), method=cv2.RANSAC, prob=cfg.ransac_confidence, threshold=thr, maxIters=2000
-        )
+        sigma_rot = math.radians(cfg.rotation_prior_sigma_deg) if R_prior is not None else math.inf
+        known: KnownRotationPose | None = None
+        if R_prior is not None:
+            known = known_rotation.estimate(xy1, xy2, R_prior, thr, sigma_rot)
+            if known is None:
+                res.reason = "the translation with the navdata's rotation could not be estimated (too few tracks)"
+                return res
+            res.rotation_change_deg = known.rotation_change_deg
+            if known.rotation_change_deg > cfg.max_rotation_change_deg:
+                res.reason = (
+                    f"the images' rotation between the keyframes is {known.rotation_change_deg:.2f} deg from the "
+                    f"navdata attitude's (max {cfg.max_rotation_change_deg:g} deg): the attitude or the tracks are "
+                    "wrong"
+                )
+                return res
+            E, mask = hat(known.t) @ known.R, known.inliers.astype(np.uint8)
+        else:
+            E, mask = cv2.findEssentialMat(  # type: ignore[assignment]
+                xy1, xy2, np.eye(3), method=cv2.RANSAC, prob=cfg.ransac_confidence, threshold=thr, maxIters=2000
+            )
         H, mask_h = cv2.findHomography(
             xy1, xy2, cv2.RANSAC, math.sqrt(_CHI2_2DOF_95) * thr, maxIters=2000, confidence=cfg.ransac_confidence
         )
@@ -552,7 +595,11 @@ class Initialiser:
         # The candidate relative poses of both models, each with its cheirality count on that model's inliers.
         max_depth = float(cfg.max_depth_baselines)
         sols: dict[str, list[_Solution]] = {"essential": [], "homography": []}
-        if e_ok and inl_e.sum() >= cfg.min_inliers:
+        if known is not None and inl_e.sum() >= cfg.min_inliers:
+            for tc in (known.t, -known.t):  # the rotation is known: no twisted pair
+                ok_c = _cheirality(known.R, tc, xy1[inl_e], xy2[inl_e], max_depth)
+                sols["essential"].append(_Solution("essential", known.R, tc, ok_c))
+        elif e_ok and inl_e.sum() >= cfg.min_inliers:
             for Rc, tc in _essential_poses(np.asarray(E, dtype=np.float64)):
                 ok_c = _cheirality(Rc, tc, xy1[inl_e], xy2[inl_e], max_depth)
                 sols["essential"].append(_Solution("essential", Rc, tc, ok_c))
@@ -593,7 +640,9 @@ class Initialiser:
         T21 = make_pose(R, t)
         par_all = _angles_deg((R @ rays1[inl].T).T, rays2[inl])
         res.median_parallax_deg = float(np.median(par_all))
-        res.direction_sigma_deg = direction_sigma_deg(R, chosen.t, xy1[inl], xy2[inl])
+        res.direction_sigma_deg = direction_sigma_deg(
+            R, chosen.t, xy1[inl], xy2[inl], sigma_rot if chosen.model == "essential" else math.inf
+        )
         if overruled and not res.direction_sigma_deg <= cfg.prior_overrule_sigma_deg:
             res.reason = (
                 f"{why_not}; the images' own solution fixes its direction only to +-{res.direction_sigma_deg:.2f} deg "
@@ -769,6 +818,8 @@ class Initialiser:
             frame_number=frame_number,
             t_sample_ns=t_sample_ns,
         )
+        if self._R_prior is not None:
+            k2.rotation_prior = (s.R_world_cam1 @ self._R_prior.T, math.radians(cfg.rotation_prior_sigma_deg))
         m.add_keyframe(k2)
         p_w = p_c1 @ s.R_world_cam1.T
         for a, b, p in zip(uv1, uv2, p_w, strict=True):

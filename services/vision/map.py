@@ -37,6 +37,9 @@ class Keyframe:
     t_sample_ns: int = 0
     thumbnail: npt.NDArray[np.float32] | None = None  # relocaliser's small blurred zero-mean image
     fixed: bool = False  # held fixed in bundle adjustment (the first keyframe)
+    # (R_world_cam, 1-sigma [rad]) another sensor gave this keyframe's rotation (the navdata attitude at the second
+    # init keyframe): bundle adjustment holds the rotation near it softly (bundle.py); None: free
+    rotation_prior: tuple[FloatArray, float] | None = None
 
     @property
     def T_cam_world(self) -> FloatArray:

@@ -8,7 +8,9 @@
   move climbed (the control's maneuver goes 10 cm right and 15 cm up), the scale comes from the altitude change
   alone — the altimeter is precise, the navdata velocities behind the sideways part drift. The direction of that
   move (in keyframe 1's camera frame) is the initialiser's motion prior: an image solution far from it is rejected
-  (a plane's second homography solution, a far scene's ill-determined direction). The snapshot's `event`
+  (a plane's second homography solution, a far scene's ill-determined direction). The candidates' rotations (the
+  navdata attitude, the filter's yaw change) give the relative rotation between the keyframes, which the
+  initialiser takes as known (to `InitConfig.rotation_prior_sigma_deg`). The snapshot's `event`
   is "init", or "init_failed" with the reason (nothing is
   kept, the next `init1` starts over). The map's keyframe ids are the tracker's candidate ids.
 - other candidates: `Mapper.add_keyframe` (re-find points, new points by epipolar search, local bundle adjustment).
@@ -170,7 +172,11 @@ class MapperCore:
             # re-chooses) an image solution more than InitConfig.max_prior_angle_deg away from it.
             R_world_cam1 = pose_matrix(first.T_map_cam)[:3, :3]
             prior = R_world_cam1.T @ delta / baseline if baseline > 0 else None
+            # The navdata attitude's rotation between the keyframes (x2 = R x1 + t): the initialiser estimates the
+            # translation with it known (a far scene's five-point solutions are unreliable).
+            R_cam2_cam1 = pose_matrix(c.T_map_cam)[:3, :3].T @ R_world_cam1
             res = self.initialiser.finish(image, self.camera, baseline, motion_prior_cam1=prior,
+                                          rotation_prior_cam2_cam1=R_cam2_cam1,
                                           frame_number=c.frame_number, t_sample_ns=c.t_sample_ns)  # fmt: skip
             self.initialiser.reset()
             if not res.ok or res.map is None:

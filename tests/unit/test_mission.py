@@ -35,5 +35,5 @@ def test_failed_manoeuvres_retry_with_a_longer_baseline_refusals_with_the_same(m
     ])  # fmt: skip
     seen: list[OpsReply] = []
     last = mission.init_map(bus, seen.append, attempts=3)
-    assert [r.baseline_m for r in bus.requests] == [None, None, pytest.approx(0.2)]
+    assert [r.baseline_m for r in bus.requests] == [None, None, pytest.approx(0.3)]
     assert len(seen) == 3 and last is seen[-1] and not last.ok
