@@ -15,7 +15,7 @@ service it starts).
     [vision.bundle]   services/vision/mapper_config.py BundleConfig (the mapper's bundle adjustment)
     [vision.mapper]   services/vision/mapper_config.py MapperConfig
     [vision.camera]   services/vision/camera_config.py CameraConfig (a `vision calibrate` file, or inline values)
-    [sim]             services/sim/service.py SimOptions (scene, seed, losses); [sim.physics.*] the simulated drone
+    [sim]             services/sim/options.py SimOptions (scene, seed, losses); [sim.physics.*] the simulated drone
 
 Relative paths in the file are relative to the file's folder; in `--set`, to the working directory.
 """
@@ -37,7 +37,7 @@ from dronestab.tunables import Spec, spec_of
 from services.control.config import ControlConfig
 from services.fusion.config import FusionConfig
 from services.link.config import LinkConfig
-from services.sim.service import SimOptions
+from services.sim.options import SimOptions
 from services.vision.camera_config import CameraConfig
 from services.vision.config import TrackerConfig
 from services.vision.mapper_config import InitConfig, MapperConfig

@@ -29,22 +29,22 @@ import time
 import tomllib
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
 
 import numpy as np
 import numpy.typing as npt
 
-from dronestab.tunables import check_tunables, tunable
 from schemas.geometry import Pose, Quat, Vec3
 from schemas.ops import OpsReply, OpsRequest
 from schemas.sim_truth import SimTruth
 from schemas.vision_pose import VisionPose
-from services.sim.config import SimConfig, WindConfig
+from services.sim.config import WindConfig
 from services.sim.drone import SimDrone, Truth
 from services.sim.faults import FAULTS, FaultError, FaultSpec
 from services.sim.model import EXPOSURE_S, SimModel
+from services.sim.options import SimOptions as SimOptions  # re-exported: its home before options.py
 from services.sim.oracle import OracleVision
 from services.sim.renderer import Renderer
 from services.sim.scene import Scene, floor_functions, load_scene
@@ -179,30 +179,6 @@ class TumWriter:
 
     def close(self) -> None:
         self._f.close()
-
-
-@dataclass(frozen=True)
-class SimOptions:
-    scene: str = "college-room"
-    address: str = "127.0.0.1"
-    seed: int = tunable(0, "-", 0, 2**63 - 1)
-    wind_mean_mps: float | None = tunable(None, "m/s", 0.0, 15.0)  # None: the scene's wind
-    scenario: Path | None = None
-    truth_file: Path | None = None
-    video: bool = True
-    # The 60 ms WiFi latencies live in SimDrone (deterministic, in sim time); on top, the wire server may add
-    # random jitter (uniform in [0, 2 x jitter], mean = jitter) and loss for navdata and AT datagrams.
-    network_jitter_s: float = tunable(0.0, "s", 0.0, 0.5)
-    navdata_loss: float = tunable(0.0, "-", 0.0, 1.0)  # fraction of navdata packets lost
-    at_loss: float = tunable(0.0, "-", 0.0, 1.0)  # fraction of AT datagrams lost
-    battery_pct: float | None = tunable(None, "%", 0.0, 100.0)  # charge at boot (None: the firmware default, full)
-    oracle_vision: bool = False  # publish a stand-in vision/pose from ground truth (source "oracle")
-    fault_log: Path | None = None  # JSON lines: fault starts/ends and every PCMD received (wall-clock arrival)
-    # the simulated drone's physics, firmware, sensors and latencies (`[sim.physics.*]` of the deployment file)
-    physics: SimConfig = field(default_factory=SimConfig)
-
-    def __post_init__(self) -> None:
-        check_tunables(self, ValueError, "sim")
 
 
 class Simulator:
