@@ -16,4 +16,10 @@ class ControlStatus(Message, frozen=True, kw_only=True):
     error_xy: Annotated[float, doc("[m] horizontal distance to the target")] = 0.0
     error_z: Annotated[float, doc("[m] target z - z")] = 0.0
     error_yaw: Annotated[float, doc("[rad] wrapped target yaw - yaw")] = 0.0
-    hovering_reason: Annotated[str, doc("why the firmware hover is commanded; empty when flying our loop")] = ""
+    hovering_reason: Annotated[
+        str,
+        doc(
+            "why the firmware hover is commanded, or 'coasting on navdata (...)' while the hold law flies on "
+            "control's own dead reckoning (fusion state stale; commands not hover); empty when flying on fusion"
+        ),
+    ] = ""

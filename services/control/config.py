@@ -143,6 +143,37 @@ class SafetyConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class CoastConfig:
+    """Coasting (coast.py): hold and goto keep flying on the controller's own navdata dead reckoning, started from
+    the last fresh fusion state, while the fusion state is stale (older than `SafetyConfig.max_state_age_s`) and
+    navdata is fresh — instead of the firmware hover, which drifts ~5–10 cm/s after its first second."""
+
+    max_s: float = tunable(3.0, "s", 0.0, 10.0)
+    """[s] 0–10. Coast at most this long, counted from its first tick; then (or with navdata stale too, or the
+    grown covariance above `SafetyConfig.max_position_cov_trace_m2`) the firmware hover as without coasting;
+    0 = never coast. [estimate] the supervisor restarts a killed fusion in 1.1–2.0 s (loaded machine), a SIGSTOP
+    row lasts 3 s; navdata dead reckoning drifts ~1–3 cm/s (the bias below)."""
+    drift_sigma_m_s: float = tunable(0.03, "m/s", 0.0, 1.0)
+    """[m/s] 0–1. The dead reckoning's horizontal variance grows by (this · time since the last fusion state)² per
+    axis: the navdata velocity bias left after the estimate below. [anchor] the bias's 0.03 m/s RMS."""
+    velocity_filter_s: float = tunable(0.3, "s", 0.01, 5.0)
+    """[s] 0.01–5. The dead reckoning's velocity follows navdata's with this time constant, the model's acceleration
+    on navdata's attitude in between (a complementary filter): navdata's 0.1 m/s of noise → ~0.03 m/s. [estimate]"""
+    velocity_bias: bool = False
+    """Remove an estimated navdata velocity bias (the exponential mean below of navdata − fusion velocity, heading
+    frame) from the dead reckoning. [measured] off: in the in-process model (1.2 s outage, seeds 2 and 4) it made
+    the worst error 64/72 mm against 45/49 mm without it — the mean disagreed with the simulator's own bias by
+    ~0.04 m/s (FusionState does not carry fusion's bias states)."""
+    bias_time_constant_s: float = tunable(1.0, "s", 0.05, 60.0)
+    """[s] 0.05–60. Time constant of the exponential means of the navdata velocity bias (navdata − fusion velocity,
+    heading frame) and of the floor height (fusion z − altitude), over the ticks whose state used vision. [tuned]
+    the simulator's bias is correlated over 2 s; the navdata noise (0.1 m/s, 20 ms) averages to ~0.01 m/s in 1 s."""
+
+    def __post_init__(self) -> None:
+        check_tunables(self, ControlConfigError)
+
+
+@dataclass(frozen=True, slots=True)
 class GotoConfig:
     """The goto mode: a straight-line reference with a trapezoidal speed profile, then arrival (behaviours.py)."""
 
@@ -294,6 +325,7 @@ class ControlConfig:
     vision it stays at 0.033–0.037 m/s²."""
     model: ModelConfig = field(default_factory=ModelConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
+    coast: CoastConfig = field(default_factory=CoastConfig)
     goto: GotoConfig = field(default_factory=GotoConfig)
     init: InitConfig = field(default_factory=InitConfig)
     land: LandConfig = field(default_factory=LandConfig)

@@ -21,6 +21,18 @@ variance is above `disturbance_ff_max_sigma_m_s2`² or absent (0: an older fusio
 
 When the fusion state carries no real prediction (predicted not ahead of now by `min_prediction_lead_s`), the
 slower `xy_unpredicted` gains fly: the loop then carries the whole measurement delay (tune.py).
+
+Coasting (coast.py, ControlConfig.coast): when the fusion state goes stale (older than `max_state_age_s`: fusion
+killed, hung, its messages lost) while navdata is fresh, a plain hold or goto (never take-off, init, land, the
+geofence's landing, an emergency) keeps flying for up to `coast.max_s` on the controller's own dead reckoning from
+the last fresh state, through the same behaviours, hold law and safety rules (geofence and covariance bound on the
+coasted estimate). The status says so: hovering_reason "coasting on navdata: ..." while the commands are the hold
+law's (ControlCommand.hover false). A fresh state ends it at once — except one that fails only the covariance
+bound with the same reset_counter (a restarted fusion resumed from its note, position uncertain until vision
+re-takes it), which the coast bridges while its own estimate stays within the bound; a state with another
+reset_counter is used at once with the usual frame jump, measured from the coasted estimate. After `coast.max_s`,
+with navdata stale, or when a safety rule trips on the coasted estimate: the firmware hover as without coasting,
+until a fresh state comes.
 """
 
 from __future__ import annotations
@@ -53,9 +65,10 @@ from services.control.behaviours import (
     init_program_steps,
     wrap_angle,
 )
+from services.control.coast import Coaster
 from services.control.config import ControlConfig
 from services.control.pid import Pid, clamp
-from services.control.safety import Assessment, Safety, is_airborne
+from services.control.safety import Assessment, Safety, is_airborne, position_cov_trace
 
 log = logging.getLogger(__name__)
 
@@ -183,6 +196,8 @@ class Ticket:
 
 
 LANDING_PROGRAMS = frozenset({"land", "geofence"})
+COASTING_BEHAVIOURS = (Hold, Goto)  # exactly these types (not the init manoeuvre's Settle, BaselineMove, ...)
+COAST_PREFIX = "coasting on navdata"
 INIT_BASELINE_RANGE_M = (0.02, 1.0)  # [m] an ops/init baseline_m must lie in ± this (room to fly, parallax)
 
 
@@ -206,19 +221,36 @@ class Controller:
         self._vision_used_ns: int | None = None  # the last tick whose state had vision_used
         self._sequence = 0
         self.emergency = False
+        self.coaster = Coaster(cfg.coast, cfg.model, cfg.model.prediction_horizon_s)
+        self._coast_since_ns: int | None = None  # the first tick of the running coast
+        self._coast_spent = ""  # why the last coast ended (no new coast until a fresh state), or ''
+        self._flew_coasting = False  # this tick's command came from the hold law on the dead reckoning
+
+    @property
+    def coasting(self) -> bool:
+        """The last tick flew on the dead reckoning (coast.py)."""
+        return self._coast_since_ns is not None
 
     # --- per tick ------------------------------------------------------------------------------------------------
 
     def tick(self, state: FusionState | None, nav: Navdata | None, now_ns: int) -> TickOutput:
         """One control step with the latest inputs."""
+        self._flew_coasting = False
+        out = self._step(state, nav, now_ns)
+        if self._coast_since_ns is not None and not self._flew_coasting:  # a landing, the geofence, idle, ...
+            self._end_coast(out.status.hovering_reason or out.status.mode, now_ns)
+        return out
+
+    def _step(self, state: FusionState | None, nav: Navdata | None, now_ns: int) -> TickOutput:
         dt = self.cfg.period_s if self._last_tick_ns is None else (now_ns - self._last_tick_ns) / NS_PER_S
         dt = min(max(dt, 0.0), MAX_DT_S)
         self._last_tick_ns = now_ns
+        if state is not None and state.vision_used:
+            self._vision_used_ns = now_ns
+        self.state, self.nav = state, nav  # requests are judged on the real state, never on a coasted one
+        state, coast_reason = self._coast(state, nav, now_ns)
         if state is not None:
             self._detect_reset(state)
-            if state.vision_used:
-                self._vision_used_ns = now_ns
-        self.state, self.nav = state, nav
         current = self.queue.peek()
         # Vision lost before a vision-based mode took over (e.g. right after the map initialisation) does not count.
         flies_on_vision = current is not None and current.uses_vision
@@ -240,6 +272,10 @@ class Controller:
             if not override and state is None:
                 override = "no fusion state yet"
         if override:
+            if coast_reason:
+                self._end_coast(override, now_ns)
+            if self._coast_spent:
+                override = f"{override} ({self._coast_spent})"
             self._paused = True
             return self._hover(override, now_ns)
         if state is None:  # a behaviour that needs no state (land, hover) gets a placeholder
@@ -253,7 +289,86 @@ class Controller:
             return self._idle(a, now_ns)
         if isinstance(out, Hover):
             return self._hover(out.reason, now_ns)
-        return self._fly(state, out, dt, now_ns)
+        return self._fly(state, out, dt, now_ns, coast_reason)
+
+    # --- coasting (coast.py) ---------------------------------------------------------------------------------------
+
+    def _coast(self, state: FusionState | None, nav: Navdata | None, now_ns: int) -> tuple[FusionState | None, str]:
+        """The state to fly on this tick and, when it is the dead reckoning, the status text (else '')."""
+        c, sc = self.cfg.coast, self.cfg.safety
+        coaster = self.coaster
+        if state is None:
+            return state, ""
+        age = (now_ns - state.t_sample_ns) / NS_PER_S
+        fresh = age <= sc.max_state_age_s
+        anchor = coaster.anchor
+        same_frame = anchor is not None and anchor.reset_counter == state.reset_counter
+        trace = position_cov_trace(state)
+        uncertain = trace > sc.max_position_cov_trace_m2
+        if fresh and not (self.coasting and same_frame and uncertain):
+            if self._coast_since_ns is not None:
+                log.info(
+                    "coasting ends after %.2f s: the fusion state is back", (now_ns - self._coast_since_ns) / NS_PER_S
+                )
+            self._coast_since_ns = None
+            self._coast_spent = ""
+            coaster.anchor_on(state, nav)
+            if nav is not None:
+                coaster.advance(nav)
+            return state, ""
+        if nav is not None:
+            coaster.advance(nav)
+        why = self._coast_refusal(state, nav, now_ns, same_frame)
+        if why:
+            if self.coasting:
+                self._end_coast(why, now_ns)
+            return state, ""
+        assert nav is not None
+        since = self._coast_since_ns if self._coast_since_ns is not None else now_ns
+        est = coaster.estimate(nav, now_ns)
+        if est is None:
+            return state, ""
+        if self._coast_since_ns is None:
+            log.warning("coasting on navdata dead reckoning: the fusion state is %.2f s old", age)
+        self._coast_since_ns = since
+        spent = (now_ns - since) / NS_PER_S
+        what = (
+            f"the fusion state's position covariance trace {trace:.3f} m² > {sc.max_position_cov_trace_m2:.3f} m²"
+            if fresh
+            else f"fusion state {age:.2f} s old (> {sc.max_state_age_s:.2f} s)"
+        )
+        return est, f"{COAST_PREFIX} ({what}), {spent:.2f} of {c.max_s:.1f} s"
+
+    def _coast_refusal(self, state: FusionState, nav: Navdata | None, now_ns: int, same_frame: bool) -> str:
+        """Why this tick may not coast ('' if it may)."""
+        c, sc = self.cfg.coast, self.cfg.safety
+        if c.max_s <= 0.0:
+            return "coasting off"
+        if self._coast_spent:
+            return self._coast_spent
+        if nav is None or (now_ns - nav.t_sample_ns) / NS_PER_S > sc.max_navdata_age_s:
+            return "navdata stale too"
+        if self.emergency or nav.emergency or not is_airborne(nav):
+            return "not flying"
+        cur = self.queue.peek()
+        if cur is None or type(cur) not in COASTING_BEHAVIOURS or self.queue.name in LANDING_PROGRAMS:
+            return "no hold or goto running"
+        if self.coaster.anchor is None or not same_frame:
+            return "no fusion state to coast from"
+        if self._coast_since_ns is None and self._paused:
+            return "already hovering"
+        if self._coast_since_ns is not None and (now_ns - self._coast_since_ns) / NS_PER_S > c.max_s:
+            return f"coast limit {c.max_s:.1f} s"
+        return ""
+
+    def _end_coast(self, why: str, now_ns: int) -> None:
+        """End the running coast: none again until a fresh fusion state; the hover reasons until then say why."""
+        if self._coast_since_ns is None:
+            return
+        spent = (now_ns - self._coast_since_ns) / NS_PER_S
+        log.warning("coasting ends after %.2f s: %s; firmware hover", spent, why)
+        self._coast_since_ns = None
+        self._coast_spent = f"after coasting {spent:.2f} s: {why}"
 
     def _detect_reset(self, state: FusionState) -> None:
         if (
@@ -334,6 +449,7 @@ class Controller:
     def _hover(self, reason: str, now_ns: int) -> TickOutput:
         self._commanding = True
         self.law.reset()
+        self.coaster.sent(now_ns, 0.0, 0.0)
         cur = self.queue.current
         mode = cur.mode if cur is not None else "idle"
         return TickOutput(self._command(now_ns, hover=True), self._status(mode, reason, now_ns))
@@ -352,14 +468,16 @@ class Controller:
             return None
         return state.disturbance_x, state.disturbance_y
 
-    def _fly(self, state: FusionState, out: Fly, dt: float, now_ns: int) -> TickOutput:
+    def _fly(self, state: FusionState, out: Fly, dt: float, now_ns: int, note: str = "") -> TickOutput:
         lead_s = (state.t_predicted_ns - now_ns) / NS_PER_S
         self.law.use_prediction_gains(lead_s >= self.cfg.min_prediction_lead_s)
         law = self.law.compute(state.predicted, out.target, dt, self.disturbance(state))
         self._commanding = True
         cmd = self._command(now_ns, hover=False, roll=law.roll, pitch=law.pitch, yaw_rate=law.yaw_rate, vz=law.vz)
+        self.coaster.sent(now_ns, law.roll, law.pitch)
+        self._flew_coasting = bool(note)
         cur = self.queue.current
-        return TickOutput(cmd, self._status(cur.mode if cur is not None else "hold", "", now_ns, law))
+        return TickOutput(cmd, self._status(cur.mode if cur is not None else "hold", note, now_ns, law))
 
     # --- operator requests -----------------------------------------------------------------------------------------
 

@@ -165,7 +165,9 @@ class ControlService:
         last = time.monotonic() - period  # the last tick of either kind (for the at-least-every rule)
         last_fresh = last  # the last tick on a new state (for the rate cap: a keep-alive tick never delays one)
         while not self._stop.is_set():
-            wait = last + MAX_TICK_PERIODS * period - time.monotonic()
+            # Coasting (no new states, flying on navdata dead reckoning): every period, not every 1.5.
+            every = period if self.controller.coasting else MAX_TICK_PERIODS * period
+            wait = last + every - time.monotonic()
             _, count = self._state.wait_newer(seen, timeout=max(wait, 0.0))
             fresh = count > seen
             now = time.monotonic()
@@ -174,7 +176,7 @@ class ControlService:
                 if early > 0.0 and self._stop.wait(early):
                     return
                 seen = self._state.count
-            elif now - last < MAX_TICK_PERIODS * period:
+            elif now - last < every:
                 continue
             last = time.monotonic()
             if fresh:

@@ -13,6 +13,11 @@ does (services/fusion/simdata.py `_navdata`), `OracleVision` (services/sim/oracl
 - what the real processes add is not modelled: scheduling jitter, the bus (~1 ms), a loaded CPU. So this is the
   best case of the process version; the README reports both.
 
+Fusion outage (`InprocessOptions.outage_s`, from `outage_at_s` after the push): control is handed the last state
+it got before it, as the service's latest-value slot does when fusion dies or hangs (fusion itself runs on, so
+afterwards its states come back at once, as after a SIGSTOP; a killed fusion's successor would add its note's
+uncertain moment). `outage_worst_m`: the largest error from the outage's start to the end.
+
 Sequence as `eval hold`: take off, wait for the filter to use vision, `hold` here, settle, take the hold point as the
 mean truth over the 2 s before the push, push `push_m` sideways (world y), measure `duration_s`. Metrics as
 services/eval/hold.py: `error_after_m`, `rms_m`, `max_excursion_m`, `settle_s`, `filter_rms_m`.
@@ -76,6 +81,7 @@ class InprocessResult:
     # (t after push [s], filter − truth x, y [m]) of the filtered state at its own time
     filter_series: list[tuple[float, float, float]] = field(default_factory=list)
     offset_series: list[tuple[float, float]] = field(default_factory=list)  # truth − hold point (x, y) [m]
+    outage_worst_m: float = math.nan  # [m] the largest error from the fusion outage's start to the end
 
 
 @dataclass(frozen=True)
@@ -90,6 +96,8 @@ class InprocessOptions:
     oracle: OracleConfig = field(default_factory=OracleConfig)
     wind: WindConfig | None = None  # None: the scene's
     sim: SimConfig | None = None  # None: the simulator's defaults
+    outage_at_s: float = 0.0  # [s] after the push: control gets no new fusion state from then ...
+    outage_s: float = 0.0  # [s] ... for this long (0: no outage)
 
 
 def _sim_ns(t: float) -> int:
@@ -126,6 +134,7 @@ def run_hold(seed: int, opts: InprocessOptions | None = None, scene: Scene | Non
     nav = None
     truth_t: deque[float] = deque(maxlen=200)
     truth_xy: deque[tuple[float, float]] = deque(maxlen=200)
+    last_st = None  # the last state control was handed (its latest-value slot during an outage)
     drone.on_ftrim()
     while True:
         t = drone.t
@@ -145,6 +154,9 @@ def run_hold(seed: int, opts: InprocessOptions | None = None, scene: Scene | Non
             next_ctrl += ctrl_period
             now = _sim_ns(t)
             st = core.state_at(now) if core.initialised else None
+            if o.outage_s > 0.0 and phase == "after" and 0.0 <= t - t_push - o.outage_at_s < o.outage_s:
+                st = last_st
+            last_st = st
             if phase == "takeoff" and drone.firmware.major in (CtrlStateMajor.HOVERING, CtrlStateMajor.FLYING):
                 phase, t_phase = "wait_vision", t
             out = ctrl.tick(st, nav, now)
@@ -202,6 +214,9 @@ def run_hold(seed: int, opts: InprocessOptions | None = None, scene: Scene | Non
         err_series=[(float(a), float(b)) for a, b in errs[::20]],
         filter_series=[(a[0], a[1] - a[3], a[2] - a[4]) for a in est],
         offset_series=offsets[::20],
+        outage_worst_m=float(e[tr_ >= o.outage_at_s].max())
+        if o.outage_s > 0.0 and np.any(tr_ >= o.outage_at_s)
+        else math.nan,
     )
 
 

@@ -62,7 +62,8 @@ def test_sigkill_of_fusion_restarted_within_2s_and_the_hold_resumes(tmp_path) ->
     assert row.restarts == 1 and "restarted it 1x" in row.supervisor, row  # by the supervisor
     assert row.flags.get("token-gone", math.inf) <= 1.5, row  # the bus saw it die
     assert row.back_s <= 2.0, row  # its new process's token
-    assert "control-hover" in row.flags and "fusion state" in row.drone_did, row  # control hovered on the old state
+    # control left fusion's loop on the old state: it coasted on navdata (services/control/coast.py)
+    assert "control-hover" in row.flags and "hovering (coasting on navdata)" in row.drone_did, row
     assert row.recovered_s <= row.back_s + 2.0, row  # and flew its hold again on the new fusion's states
     assert row.worst_m <= 0.10, row
 
@@ -71,7 +72,7 @@ def test_sigstop_of_fusion_control_hovers_and_resumes_after_sigcont(tmp_path) ->
     row = run_fault(PLANS["stop-fusion"], QUICK, tmp_path)
     assert row.services_alive, row.message
     assert row.flags.get("control-hover", math.inf) <= 1.5, row  # the stale-state rule, within ~1.5 s
-    assert "hold: hovering (fusion state)" in row.drone_did, row
+    assert "hold: hovering (coasting on navdata)" in row.drone_did, row  # coasted (then hovered after coast.max_s)
     assert row.flags.get("token-gone", math.inf) <= 1.5, row  # hung: its token vanished after the lease
     assert row.restarts == 0 and "did not restart it" in row.supervisor, row  # merely stopped: left running
     assert math.isfinite(row.back_s) and row.recovered_s <= row.back_s + 2.0, row  # the hold again after SIGCONT

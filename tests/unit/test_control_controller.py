@@ -32,7 +32,7 @@ from services.control.behaviours import (
     Target,
     Trapezoid,
 )
-from services.control.config import ControlConfig, InitConfig, SafetyConfig
+from services.control.config import CoastConfig, ControlConfig, InitConfig, SafetyConfig
 from services.control.controller import Controller, HoldLaw, world_to_body
 from services.link.navdata import CtrlStateMajor
 
@@ -289,7 +289,7 @@ def test_hold_flies_then_idle_sends_one_hover() -> None:
 
 
 def test_stale_state_hovers_and_resumes() -> None:
-    rig = Rig()
+    rig = Rig(ControlConfig(coast=CoastConfig(max_s=0.0)))  # coasting off (tests/unit/test_control_coast.py: on)
     rig.hold()
     out = rig.tick(age_s=0.5)
     assert out.command is not None and out.command.hover
