@@ -16,7 +16,8 @@ State (world frame z up; indices below), after the paper's 10-D state plus the e
     12   yaw offset       [rad]   navdata yaw − world yaw (the navdata yaw has no fixed zero), random walk
     13   floor            [m]     world z of the altimeter's zero: altitude = z − floor (re-based at floor steps)
     14-15 bx, by          [m/s]   navdata velocity bias, heading frame, Gauss-Markov
-    16-17 wx, wy          [m/s]   wind: the air's velocity, world frame, random walk (`wind_states`; 0 indoors)
+    16-17 ax_b, ay_b      [m/s²]  accelerometer bias (x, y; heading frame ≈ body at hover tilts), random walk
+    18-19 wx, wy          [m/s]   wind: the air's velocity, world frame, random walk (`wind_states`; 0 indoors)
 
 Input: a `Command` of fractions (project signs, schemas/control_command.py) or the firmware's hover (PCMD flag 0).
 
@@ -70,11 +71,11 @@ from services.fusion.config import GRAVITY_M_S2, FusionConfig
 Array = npt.NDArray[np.float64]
 
 PX, PY, PZ, VX, VY, VZ, ROLL, PITCH, YAW, YAW_RATE = range(10)
-DX, DY, YAW_OFFSET, FLOOR, BX, BY, WX, WY = range(10, 18)
-N_STATES: Final = 18
+DX, DY, YAW_OFFSET, FLOOR, BX, BY, BAX, BAY, WX, WY = range(10, 20)
+N_STATES: Final = 20
 STATE_NAMES: Final = (
     "x", "y", "z", "vx", "vy", "vz", "roll", "pitch", "yaw", "yaw_rate",
-    "dx", "dy", "yaw_offset", "floor", "bx", "by", "wind_x", "wind_y",
+    "dx", "dy", "yaw_offset", "floor", "bx", "by", "ax_bias", "ay_bias", "wind_x", "wind_y",
 )  # fmt: skip
 
 
@@ -183,7 +184,7 @@ def references(
 def step(x: Array, cmd: Command, dt: float, p: ModelParams, F: Array | None = None) -> Array:
     """The state `dt` seconds later under `cmd` (see module docstring). If `F` (N_STATES²) is given, the Jacobian
     ∂step/∂x is written into it (every entry)."""
-    (px, py, pz, vx, vy, vz, phi, th, psi, r, dx, dy, off, fl, bx, by, wx, wy) = x.tolist()
+    (px, py, pz, vx, vy, vz, phi, th, psi, r, dx, dy, off, fl, bx, by, bax, bay, wx, wy) = x.tolist()
     if not p.wind_states:
         wx = wy = 0.0
     phi_r, th_r, r_r, vz_r, dref = references(cmd, vx, vy, psi, p, wx, wy)
@@ -226,6 +227,8 @@ def step(x: Array, cmd: Command, dt: float, p: ModelParams, F: Array | None = No
         fl,
         bx * a_b,
         by * a_b,
+        bax,
+        bay,
         wx,
         wy,
     ]
@@ -287,6 +290,7 @@ class ProcessNoise:
         rate[FLOOR] = cfg.floor_process_noise_m_sqrt_s**2
         if cfg.wind_states:
             rate[[WX, WY]] = cfg.wind_process_noise_m_s_sqrt_s**2
+        rate[[BAX, BAY]] = cfg.accel_bias_process_noise_m_s2_sqrt_s**2
         sig2 = np.zeros(N_STATES)
         tau = np.ones(N_STATES)
         if cfg.disturbance_states:
