@@ -4,7 +4,8 @@
 paper's map initialisation as a small state machine driven by `ops/keyframe`:
 
 - no map: the first request takes keyframe 1 (`reason="init1"`) and remembers the gravity direction (navdata roll
-  and pitch through the camera mount; the map's yaw is 0 at keyframe 1) and the filter's position;
+  and pitch through the camera mount; the map's yaw is 0 at keyframe 1) and the filter's position — each at the
+  image's exposure, from short histories of the navdata and the fusion states (sample_history.py), not the newest;
 - the drone moves a known baseline (the operator, or the control's init maneuver: 10 cm to the right);
 - the second request takes keyframe 2 (`reason="init2"`): its `T_map_cam` carries the baseline — the filter's
   displacement between the two keyframes when the fusion state is there and moved more than `min_baseline_m`,
@@ -44,6 +45,7 @@ from services.vision.camera import R_BODY_CAM_ARDRONE2
 from services.vision.config import TrackerConfig
 from services.vision.map import Camera, Keyframe, Map
 from services.vision.mapsync import apply_update, pose_msg
+from services.vision.sample_history import SampleHistory
 from services.vision.se3 import make_pose
 from services.vision.tracker import Tracker, TrackResult
 
@@ -61,6 +63,12 @@ class InitProcedure:
     min_baseline_m: float = 0.03  # [m] 0.005-0.5: a filter displacement below this is not trusted as the baseline
     max_candidate_wait_s: float = 3.0  # [s] 0.5-30: a keyframe candidate not in the map after this is given up
     trail_every_frames: int = 3  # [frames] 1-30: between the init keyframes, every n-th frame goes to the mapper
+    # [ms] 0-200: an init keyframe's attitude is the mean navdata roll/pitch within +- this of the image's exposure
+    # (0: interpolated between the two samples around it). Measured on the bus (gymnasium, 7 inits, the relative
+    # rotation against truth, mean): interpolated 0.27 deg, +-10 ms 0.24, +-25 ms 0.26, +-50 ms 0.23; the newest
+    # navdata (before 2026-12) 0.35. With this in the service: 0.14-0.39 deg (7 other inits, RMS 0.26).
+    attitude_half_window_ms: float = 50.0
+    history_span_s: float = 3.0  # [s] 0.5-30: navdata and filter states kept to look up an exposure's attitude
 
     def __post_init__(self) -> None:
         if not 0.02 <= self.default_baseline_m <= 1.0:
@@ -71,6 +79,10 @@ class InitProcedure:
             raise ValueError(f"trail_every_frames {self.trail_every_frames} must be in [1, 30]")
         if not 0.5 <= self.max_candidate_wait_s <= 30.0:
             raise ValueError(f"max_candidate_wait_s {self.max_candidate_wait_s} must be in [0.5, 30] s")
+        if not 0.0 <= self.attitude_half_window_ms <= 200.0:
+            raise ValueError(f"attitude_half_window_ms {self.attitude_half_window_ms} must be in [0, 200] ms")
+        if not 0.5 <= self.history_span_s <= 30.0:
+            raise ValueError(f"history_span_s {self.history_span_s} must be in [0.5, 30] s")
 
 
 @dataclass
@@ -123,6 +135,10 @@ class TrackerCore:
         self.init_result: tuple[bool, str] | None = None  # the mapper's answer to the last init2
         self._nav: Navdata | None = None
         self._fusion: FusionState | None = None
+        # Navdata (roll, pitch) and filter (x, y, z, yaw) by sample time: the init keyframes take them at the image's
+        # exposure, not the newest (sample_history.py says why).
+        self._nav_history = SampleHistory(2, self.init_cfg.history_span_s)
+        self._fusion_history = SampleHistory(4, self.init_cfg.history_span_s, angle_columns=(3,))
         self._frame: _Frame | None = None
         self._p1: FloatArray | None = None  # filter position at keyframe 1 [m]
         self._yaw1 = 0.0  # filter yaw at keyframe 1 [rad]: the map's yaw 0
@@ -140,10 +156,15 @@ class TrackerCore:
 
     # --- inputs ---------------------------------------------------------------------------------------------------
     def on_navdata(self, nav: Navdata) -> None:
+        """Every navdata message, in arrival order (the newest is also kept whole)."""
         self._nav = nav
+        self._nav_history.add(nav.t_sample_ns, (nav.roll, nav.pitch))
 
     def on_fusion(self, st: FusionState) -> None:
+        """Every fusion state, in arrival order (the newest drives the tracker's prior)."""
         self._fusion = st
+        s = st.state
+        self._fusion_history.add(st.t_sample_ns, (s.x, s.y, s.z, s.yaw))
 
     def on_map(self, update: MapUpdate) -> None:
         """Apply a mapper snapshot (any event); init answers end the `waiting_init` state."""
@@ -350,19 +371,38 @@ class TrackerCore:
             measured_uv=uv,
         )
 
-    def gravity_rotation(self) -> FloatArray:
-        """R_world_cam at keyframe 1: navdata roll/pitch through the camera mount, yaw 0 (identity mount if no
-        navdata has arrived)."""
-        roll = self._nav.roll if self._nav is not None else 0.0
-        pitch = self._nav.pitch if self._nav is not None else 0.0
+    def gravity_rotation(self, t_ns: int | None = None) -> FloatArray:
+        """R_world_cam with yaw 0: the navdata roll/pitch at `t_ns` (an image's exposure; None: the newest) through
+        the camera mount (identity mount if no navdata has arrived)."""
+        roll, pitch = self.attitude_at(t_ns)
         R: FloatArray = rotation_world_body(roll, pitch, 0.0) @ R_BODY_CAM_ARDRONE2
         return R
 
-    def _filter_position(self) -> FloatArray | None:
+    def attitude_at(self, t_ns: int | None) -> tuple[float, float]:
+        """Navdata (roll, pitch) [rad] at `t_ns`: the mean within +-`InitProcedure.attitude_half_window_ms`, from
+        the history; the newest navdata when `t_ns` is None or outside the history; 0 without navdata."""
+        if t_ns is not None:
+            v = self._nav_history.at(t_ns, int(self.init_cfg.attitude_half_window_ms * 1e6))
+            if v is not None:
+                return float(v[0]), float(v[1])
+            if self._nav is not None:
+                log.warning("no navdata around the frame's exposure (%.0f ms from the newest): the newest is used",
+                            (t_ns - self._nav.t_sample_ns) * 1e-6)  # fmt: skip
+        if self._nav is None:
+            return 0.0, 0.0
+        return self._nav.roll, self._nav.pitch
+
+    def filter_at(self, t_ns: int | None) -> tuple[FloatArray, float] | None:
+        """The filter's position [m] and yaw [rad] at `t_ns` (interpolated in its history; the newest state when
+        `t_ns` is None or outside it), or None without a fusion state."""
+        if t_ns is not None:
+            v = self._fusion_history.at(t_ns)
+            if v is not None:
+                return v[:3].copy(), float(v[3])
         st = self._fusion
         if st is None:
             return None
-        return np.array([st.state.x, st.state.y, st.state.z])
+        return np.array([st.state.x, st.state.y, st.state.z]), st.state.yaw
 
     def request_keyframe(self) -> KeyframeOutcome:
         """`ops/keyframe`: step the initialisation, or add a keyframe to an existing map."""
@@ -370,24 +410,27 @@ class TrackerCore:
             return KeyframeOutcome(False, "no video frame has arrived yet")
         if self.state == "waiting_init":
             return KeyframeOutcome(False, "the map is being initialised: wait for it")
+        # The keyframe's attitude and filter state at the image's exposure (sample_history.py: not the newest).
+        t_exposure = self._frame.t_sample_ns
+        filt = self.filter_at(t_exposure)
         if self.state in ("no_map",):
             self.store.clear()
-            R = self.gravity_rotation()
+            R = self.gravity_rotation(t_exposure)
             c = self._candidate(make_pose(R, np.zeros(3)), "init1")
             assert c is not None
             self._in_flight = None
             self._R1 = R
             self._init1_id = c.keyframe_id
             self._since_trail = 0
-            self._p1 = self._filter_position()
-            self._yaw1 = self._fusion.state.yaw if self._fusion is not None else 0.0
+            self._p1 = filt[0] if filt is not None else None
+            self._yaw1 = filt[1] if filt is not None else 0.0
             self.state = "init1"
             self.init_result = None
             return KeyframeOutcome(True, "first keyframe taken: move the drone ~10 cm to the right, then request the "
                                          "second keyframe", c)  # fmt: skip
         if self.state == "init1":
             R1 = self._R1 if self._R1 is not None else self.gravity_rotation()
-            p2 = self._filter_position()
+            p2 = filt[0] if filt is not None else None
             baseline = self.init_cfg.default_baseline_m
             how = "the configured baseline"
             t = R1 @ np.array([baseline, 0.0, 0.0])  # camera x = right: the paper's sideways move
@@ -398,10 +441,11 @@ class TrackerCore:
                     # its z is the altimeter's, which the mapper uses to fix the scale when the move climbed.
                     t = rot_z(-self._yaw1) @ d
                     baseline, how = float(np.linalg.norm(d)), f"the filter's displacement, {d[2] * 100:+.1f} cm up"
-            # Its rotation: the navdata attitude now, with the filter's yaw change since keyframe 1 (the map's yaw is
-            # 0 there): the mapper's rotation prior between the keyframes (InitConfig.rotation_prior_sigma_deg).
-            dyaw = self._fusion.state.yaw - self._yaw1 if self._fusion is not None else 0.0
-            c = self._candidate(make_pose(rot_z(dyaw) @ self.gravity_rotation(), t), "init2")
+            # Its rotation: the navdata attitude at its exposure, with the filter's yaw change since keyframe 1's (the
+            # map's yaw is 0 there): the mapper's rotation prior between the keyframes
+            # (InitConfig.rotation_prior_sigma_deg).
+            dyaw = filt[1] - self._yaw1 if filt is not None else 0.0
+            c = self._candidate(make_pose(rot_z(dyaw) @ self.gravity_rotation(t_exposure), t), "init2")
             assert c is not None
             self._in_flight = None
             self.state = "waiting_init"

@@ -128,20 +128,24 @@ class InitConfig:
     # without intermediate frames 0.57 (181 of 320, parallax 0.40 deg, 90 deg off) with a small sigma (0.41 deg).
     prior_overrule_inlier_ratio: float = tunable(0.85, "-", 0.0, 1.0)
     # [deg] 1 sigma per axis of the rotation prior between the init keyframes (the navdata attitude's relative
-    # rotation: roll/pitch white noise 0.1 deg and a bias correlated over 30 s, yaw drift 2 deg/min, the 60 ms
-    # navdata vs 120 ms video latency while hovering; sim SensorConfig): with it the essential matrix is estimated with
+    # rotation: roll/pitch white noise 0.1 deg and a bias correlated over 30 s, yaw drift 2 deg/min; sim
+    # SensorConfig; taken at each image's exposure, core.py): with it the essential matrix is estimated with
     # the rotation known (known_rotation.py), which a far scene needs — gymnasium, 20 cm right + 15 cm up, ideal
     # motion: the five-point RANSAC initialised 2 of 10 seeds (many wrong solutions at 0.14-0.5 deg of parallax).
     # Measured (gymnasium, 1 deg random tilt, prior 0.15 deg off per axis, 8 seeds): 50 cm right + 15 cm up, 0.15:
     # 6 of 8 initialise, 1.5-3.1 deg off (five-point: 3 of 8, 2.7-9.4 deg off, point depths 15-48 % short); 0.3:
     # 5 of 8; 30 cm, 0.15: 3 of 8. The depths' scale error is ~ the prior's error / the parallax (3-14 % there).
-    # Bundle adjustment keeps it (Keyframe.rotation_prior). 0: the five-point algorithm always — the default until
-    # the attitude's relative rotation is measured on the bus: live in the gymnasium (3 seeds) it was ~1 deg off, not
-    # 0.15 (one seed refused three times at 1.06 deg; the two others held worse, 0.042 and 0.059 m, than the
-    # five-point's 0.034), likely the 60 ms navdata vs 120 ms video latency; opt in with 0.15 for far scenes.
-    rotation_prior_sigma_deg: float = tunable(0.0, "deg", 0.0, 10.0)
-    # [deg] the refined rotation may leave the prior by at most this (5 sigma; else the attitude or the tracks are
-    # wrong: fail). Measured: 0.04-0.46 deg with a right prior (above), 1.0 deg with one 3 deg off (then refused).
+    # Bundle adjustment keeps it (Keyframe.rotation_prior). 0: the five-point algorithm always. Measured on the bus
+    # against truth at the exposures (gymnasium, 3 seeds, 7 inits each): with the newest navdata (sampled 90-170 ms
+    # after the image, as before 2026-12) 0.15-0.59 deg off (RMS 0.38); with the attitude at the exposure (core.py,
+    # +-50 ms mean) 0.14-0.39 deg (RMS 0.26: roll/pitch bias wander ~0.1-0.2 deg per axis, the yaw's drift up to
+    # 0.3 deg over the 3-7 s between them). eval hold gymnasium vision, 5 seeds: 0.25 -> 5/5 initialised, median
+    # error_after 0.037 m (0.011-0.093); 0 (five-point), the same session -> 1/5 (0.160 m); college-room 3 seeds
+    # 3/3, 0.016 m (was 0.015). Refusals left (1.06, 1.33 deg) come at the 10 cm move: the images' own rotation.
+    rotation_prior_sigma_deg: float = tunable(0.25, "deg", 0.0, 10.0)
+    # [deg] the refined rotation may leave the prior by at most this (3 sigma at 0.25; else the attitude or the
+    # tracks are wrong: fail). Measured: 0.04-0.46 deg with a right prior (above), 1.0 deg with one 3 deg off (then
+    # refused); live (gymnasium, the attitude at the exposure) 0.09 deg.
     max_rotation_change_deg: float = tunable(0.75, "deg", 0.01, 30.0)
     # triangulated points must reproject this well in both keyframes
     max_reprojection_px: float = tunable(2.0, "px", 0.1, 20.0)

@@ -215,6 +215,8 @@ class MapperCore:
             self.stats.inits += 1
             msg = (f"{len(m.points)} points from {res.n_inliers} inliers, baseline {baseline * 100:.1f} cm (scale from "
                    f"{how}), parallax {res.median_parallax_deg:.1f} deg")  # fmt: skip
+            if math.isfinite(res.rotation_change_deg):
+                msg += f", rotation {res.rotation_change_deg:.2f} deg from the attitude's"
             self.stats.last_message = msg
             log.info("map initialised: %s", msg)
             return self._update(c.t_sample_ns, "init", msg)

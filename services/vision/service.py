@@ -61,6 +61,7 @@ STATUS_PERIOD_S: Final = 5.0  # [s] between status log lines
 VIDEO_QUEUE_MAX: Final = 120  # access units waiting for the decoder (4 s at 30 Hz)
 INIT_REPLY_TIMEOUT_S: Final = 20.0  # [s] longest wait for the mapper's initialisation answer
 MAPPER_RESTART_S: Final = 1.0  # [s] delay before restarting a dead mapper
+HISTORY_FIFO_LEN: Final = 2000  # [messages] navdata/fusion states between two tracker loops (200 Hz: ~10 s)
 STATS_QUEUE_MAX: Final = 120  # vision/stats reports waiting for the mapper (2 min at 1 Hz, behind a long solve)
 
 
@@ -96,8 +97,10 @@ class VisionService:
         self._pose_pub = bus.publisher(topics.VISION_POSE, VisionPose)
         self._kf_pub = bus.publisher(topics.VISION_KEYFRAME, KeyframeCandidate, lossless=True)
         self._stats_pub = bus.publisher(topics.VISION_STATS, PointStats, lossless=True)
-        self._nav = bus.subscribe_latest(topics.LINK_NAVDATA, Navdata)
-        self._fusion = bus.subscribe_latest(topics.FUSION_STATE, FusionState)
+        # Every navdata and fusion state goes to the core (its init keyframes look up the attitude and the filter at
+        # the image's exposure in their histories); drained each tracker loop.
+        self._nav = bus.subscribe_fifo(topics.LINK_NAVDATA, Navdata, maxlen=HISTORY_FIFO_LEN)
+        self._fusion = bus.subscribe_fifo(topics.FUSION_STATE, FusionState, maxlen=HISTORY_FIFO_LEN)
         bus.subscribe(topics.LINK_VIDEO, VideoFrame, self._on_unit)
         bus.subscribe(topics.VISION_MAP, MapUpdate, self._on_map)
         bus.serve_ops("keyframe", self._ops_keyframe)
@@ -188,11 +191,9 @@ class VisionService:
                     item, self._newest = self._newest, None
                 with self.lock:
                     self._apply_maps()
-                    nav = self._nav.get()
-                    if nav is not None:
+                    while (nav := self._nav.get()) is not None:
                         self.core.on_navdata(nav)
-                    st = self._fusion.get()
-                    if st is not None:
+                    while (st := self._fusion.get()) is not None:
                         self.core.on_fusion(st)
                     if item is not None:
                         image, t_ns, number = item

@@ -84,7 +84,7 @@ def gym_pair():
             "inv": r.render_layers(T1).inverse_depth}  # fmt: skip
 
 
-ROTATION_ON = InitConfig(rotation_prior_sigma_deg=0.15)  # opt-in (off by default until measured on the bus)
+ROTATION_ON = InitConfig(rotation_prior_sigma_deg=0.15)  # the offline setting (the default is 0.25, measured live)
 
 
 def _init(g, R_prior: np.ndarray | None, config: InitConfig | None = None) -> InitResult:
