@@ -17,11 +17,11 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Final
 
+from dronestab import notefile
 from schemas.fusion_state import FusionState
 from schemas.ops import OpsRequest
 
@@ -59,13 +59,11 @@ class ResumeNote:
 
 
 def write_note(path: Path, note: ResumeNote) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(asdict(note)) + "\n")
-    os.replace(tmp, path)
+    notefile.write_json_atomic(path, asdict(note))
 
 
 def remove_note(path: Path) -> None:
-    path.unlink(missing_ok=True)
+    notefile.remove(path)
 
 
 def read_note(path: Path) -> ResumeNote | None:

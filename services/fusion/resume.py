@@ -23,11 +23,11 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Final
 
+from dronestab import notefile
 from services.fusion import model as m
 
 log = logging.getLogger(__name__)
@@ -57,13 +57,11 @@ class FusionNote:
 
 
 def write_note(path: Path, note: FusionNote) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(asdict(note)) + "\n")
-    os.replace(tmp, path)
+    notefile.write_json_atomic(path, asdict(note))
 
 
 def remove_note(path: Path) -> None:
-    path.unlink(missing_ok=True)
+    notefile.remove(path)
 
 
 def read_note(path: Path) -> FusionNote | None:
