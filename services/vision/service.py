@@ -60,7 +60,7 @@ MAPPER_NAME: Final = "mapper"
 STATUS_PERIOD_S: Final = 5.0  # [s] between status log lines
 VIDEO_QUEUE_MAX: Final = 120  # access units waiting for the decoder (4 s at 30 Hz)
 INIT_REPLY_TIMEOUT_S: Final = 20.0  # [s] longest wait for the mapper's initialisation answer
-MAPPER_RESTART_S: Final = 1.0  # [s] delay before restarting a dead mapper
+MAPPER_RESTART_S: Final = 0.5  # [s] delay before restarting a dead mapper (the supervisor's first backoff)
 HISTORY_FIFO_LEN: Final = 2000  # [messages] navdata/fusion states between two tracker loops (200 Hz: ~10 s)
 STATS_QUEUE_MAX: Final = 120  # vision/stats reports waiting for the mapper (2 min at 1 Hz, behind a long solve)
 
@@ -106,6 +106,7 @@ class VisionService:
         bus.serve_ops("keyframe", self._ops_keyframe)
         self._mapper_argv = list(mapper_argv) if mapper_argv else None
         self._mapper: subprocess.Popen[bytes] | None = None
+        self._mapper_restart_at: float | None = None  # [s] monotonic: when a dead mapper is started again
         self._threads = [
             threading.Thread(target=self._decode_loop, name="vision-decoder", daemon=True),
             threading.Thread(target=self._track_loop, name="vision-tracker", daemon=True),
@@ -152,9 +153,18 @@ class VisionService:
         log.info("mapper started, pid %d", self._mapper.pid)
 
     def _check_mapper(self) -> None:
-        if self._mapper is not None and self._mapper.poll() is not None:
+        """Called every tracker loop (a waitpid, microseconds): a dead mapper is restarted MAPPER_RESTART_S after
+        its death was seen, without pausing the tracking (it used to be checked with the 5 s status line and
+        restarted after a 1 s sleep in this loop: the mapper came back 4.4 s after a SIGKILL and no pose was
+        published for that second)."""
+        if self._mapper is None or self._mapper.poll() is None:
+            return
+        now = time.monotonic()
+        if self._mapper_restart_at is None:
             log.error("mapper exited with %s: restarting it (the map starts over)", self._mapper.returncode)
-            time.sleep(MAPPER_RESTART_S)
+            self._mapper_restart_at = now + MAPPER_RESTART_S
+        elif now >= self._mapper_restart_at:
+            self._mapper_restart_at = None
             self._start_mapper()
 
     def _decode_loop(self) -> None:
@@ -202,9 +212,9 @@ class VisionService:
                         self.published += 1
                         if candidate is not None:
                             self._kf_pub.put(candidate)
+                self._check_mapper()
                 if time.monotonic() >= next_status:
                     next_status = time.monotonic() + STATUS_PERIOD_S
-                    self._check_mapper()
                     s = self.core.stats
                     log.info(
                         "vision: %s, frames %d tracked %d lost %d reloc %d, map %d points %d keyframes, candidates "
