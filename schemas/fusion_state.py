@@ -10,6 +10,10 @@ the external force per mass on a drone at zero ground speed: the fast disturbanc
 (services/fusion/core.py `_disturbance`), the variance that of the sum. Optional (0 when absent: messages
 without them still decode; variance 0 with mean 0 means "no estimate").
 
+`nav_velocity_bias_x/y` are the filter's navdata velocity bias states (bx, by: what navdata's vx, vy read above the
+true velocity, heading frame) at `t_sample_ns`: the controller's dead reckoning through a fusion outage subtracts
+them (services/control/coast.py). Optional in the same way (0: no estimate).
+
 `T_map_cam`/`v_map_cam` are the filtered state expressed in the visual map the filter is aligned to (map
 `map_reset_counter`): the camera's pose in map units at `t_sample_ns` and its velocity — the tracker's pose prior
 (issue: "pose prior at the frame's sample time from the fusion prediction"). Empty before a map is aligned.
@@ -52,6 +56,13 @@ class FusionState(Message, frozen=True, kw_only=True):
         float, msgspec.Meta(ge=0, description="[m²/s⁴] variance of disturbance_y (0 with no estimate)")
     ] = 0.0
 
+    nav_velocity_bias_x: Annotated[
+        float, doc("[m/s] estimated navdata velocity bias, heading frame x, at t_sample_ns (0: none)")
+    ] = 0.0
+    nav_velocity_bias_y: Annotated[
+        float, doc("[m/s] estimated navdata velocity bias, heading frame y, at t_sample_ns (0: none)")
+    ] = 0.0
+
     vision_refused: Annotated[
         bool, doc("the filter refuses the current visual map: its motion disagrees with navdata's")
     ] = False
@@ -78,4 +89,6 @@ class FusionState(Message, frozen=True, kw_only=True):
             self.disturbance_y,
             self.disturbance_var_x,
             self.disturbance_var_y,
+            self.nav_velocity_bias_x,
+            self.nav_velocity_bias_y,
         )

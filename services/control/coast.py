@@ -15,9 +15,10 @@ advances with navdata alone, in the fusion's own measurement model (services/fus
   Rz(ψ_nav − yaw_offset)·(v_heading − b): the AR.Drone's vx, vy are in the heading frame (rotated by yaw only),
   `yaw_offset` is the anchor's (navdata yaw − world yaw);
 - position x, y: the integral of that velocity per navdata sample;
-  b, the navdata velocity bias (heading frame), is not in FusionState: with `velocity_bias` it is estimated here,
-  an exponential mean (`bias_time_constant_s`) of v_heading − Rz(−ψ)·v_fusion over the ticks whose fusion state
-  used vision (off by default: measured worse in the simulator, see config.py), else 0;
+  b, the navdata velocity bias (heading frame), is the anchor's: fusion's bias states (`nav_velocity_bias_*`,
+  `fusion_velocity_bias`); without them, with `velocity_bias`, it is estimated here, an exponential mean
+  (`bias_time_constant_s`) of v_heading − Rz(−ψ)·v_fusion over the ticks whose fusion state used vision (measured
+  worse in the simulator, see config.py), else 0;
 - z = floor + navdata altitude, the floor an exponential mean of (fusion z − altitude) over the same ticks; vz 0
   (the AR.Drone 2 reports none; the firmware holds the climb rate);
 - yaw = ψ_nav − yaw_offset, roll/pitch the navdata attitude, yaw rate the gyro's if present;
@@ -107,6 +108,8 @@ class Coaster:
             self.anchor = state
             self._x, self._y, self._t_ns = s.x, s.y, state.t_sample_ns
             self._vx, self._vy = s.vx, s.vy
+            if self.cfg.fusion_velocity_bias:
+                self.bias_x, self.bias_y = state.nav_velocity_bias_x, state.nav_velocity_bias_y
         if nav is None or not state.vision_used or abs(nav.t_sample_ns - state.t_sample_ns) > MAX_PAIR_SKEW_S * 1e9:
             return
         if self._bias_t_ns is not None and nav.t_sample_ns <= self._bias_t_ns:
@@ -116,7 +119,7 @@ class Coaster:
         a = 1.0 - math.exp(-dt / self.cfg.bias_time_constant_s) if dt > 0.0 else 0.0
         vhx, vhy = heading_velocity(nav)
         fx, fy = rotate(s.vx, s.vy, -s.yaw)  # fusion's velocity in the heading frame
-        if self.cfg.velocity_bias:
+        if self.cfg.velocity_bias and not self.cfg.fusion_velocity_bias:
             self.bias_x += a * (vhx - fx - self.bias_x)
             self.bias_y += a * (vhy - fy - self.bias_y)
         if nav.flying and nav.altitude > 0.0:

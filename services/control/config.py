@@ -159,11 +159,16 @@ class CoastConfig:
     velocity_filter_s: float = tunable(0.3, "s", 0.01, 5.0)
     """[s] 0.01–5. The dead reckoning's velocity follows navdata's with this time constant, the model's acceleration
     on navdata's attitude in between (a complementary filter): navdata's 0.1 m/s of noise → ~0.03 m/s. [estimate]"""
+    fusion_velocity_bias: bool = True
+    """Remove the anchor's navdata velocity bias (fusion's bx, by states, `FusionState.nav_velocity_bias_*`) from the
+    dead reckoning; `velocity_bias` below is then not used. [measured] in the in-process model (college-room, 6 seeds,
+    a fusion outage 5 s after the push) the median worst error 61 → 50 mm (1.2 s outage), 98 → 70 mm (2 s),
+    154 → 107 mm (3 s)."""
     velocity_bias: bool = False
-    """Remove an estimated navdata velocity bias (the exponential mean below of navdata − fusion velocity, heading
-    frame) from the dead reckoning. [measured] off: in the in-process model (1.2 s outage, seeds 2 and 4) it made
-    the worst error 64/72 mm against 45/49 mm without it — the mean disagreed with the simulator's own bias by
-    ~0.04 m/s (FusionState does not carry fusion's bias states)."""
+    """Without `fusion_velocity_bias`: remove an estimated navdata velocity bias (the exponential mean below of
+    navdata − fusion velocity, heading frame) from the dead reckoning. [measured] off: in the in-process model
+    (1.2 s outage, seeds 2 and 4) it made the worst error 64/72 mm against 45/49 mm without it — the mean disagreed
+    with the simulator's own bias by ~0.04 m/s."""
     bias_time_constant_s: float = tunable(1.0, "s", 0.05, 60.0)
     """[s] 0.05–60. Time constant of the exponential means of the navdata velocity bias (navdata − fusion velocity,
     heading frame) and of the floor height (fusion z − altitude), over the ticks whose state used vision. [tuned]
@@ -327,6 +332,10 @@ class ControlConfig:
     both; a gate of 0.08 (on) held no better: error after 0.111 m against 0.105 in house-frontage (seeds 0-2),
     0.026 against 0.020 in college-room (seeds 0-4; rms 0.045 both): left as it is until the feed-forward is
     re-tuned for the wind force."""
+    disturbance_ff_shrink_sigmas: float = tunable(0.0, "sigmas", 0.0, 10.0)
+    """[sigmas] 0–10. Each axis's estimate d is flown as d·d²/(d² + (k·σ)²), σ its standard deviation (0: as it
+    is): an estimate well above its σ (a steady wind) is cancelled whole, one within it (indoor turbulence) mostly
+    left to the feedback, so the estimate's noise is not flown."""
     model: ModelConfig = field(default_factory=ModelConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     coast: CoastConfig = field(default_factory=CoastConfig)

@@ -284,6 +284,8 @@ class FusionCore:
             disturbance_y=dist_y,
             disturbance_var_x=var_dx,
             disturbance_var_y=var_dy,
+            nav_velocity_bias_x=float(x[m.BX]),
+            nav_velocity_bias_y=float(x[m.BY]),
             map_reset_counter=map_rc,
             vision_refused=L.map_reset_counter is not None and L.map_reset_counter in f.refused_maps,
             T_map_cam=T_map_cam,

@@ -95,7 +95,7 @@ def test_the_heading_frame_is_rotated_into_the_world_by_the_navdata_yaw_minus_th
 
 
 def test_the_velocity_bias_and_the_floor_are_learnt_while_fusion_runs_and_removed_while_coasting() -> None:
-    rig = Rig(ControlConfig(coast=CoastConfig(velocity_bias=True)))
+    rig = Rig(ControlConfig(coast=CoastConfig(velocity_bias=True, fusion_velocity_bias=False)))
     rig.hold()
     last = None
     for _ in range(150):  # 5 s: fusion says still at z 1 m, navdata reads 0.05 m/s forward and 0.8 m altitude
@@ -109,6 +109,31 @@ def test_the_velocity_bias_and_the_floor_are_learnt_while_fusion_runs_and_remove
     out = Outage(rig, last).run(1.5, vx=0.05, altitude=0.8)
     assert out.status.hovering_reason.startswith("coasting")
     assert out.status.error_xy < 0.01 and out.status.error_z == pytest.approx(0.0, abs=0.01)  # bias removed
+
+
+def test_the_anchors_fusion_velocity_bias_is_removed_while_coasting() -> None:
+    # Fusion's bias states say navdata reads 0.05 m/s forward and -0.02 m/s left above the truth; the drone is still.
+    rig = Rig()
+    rig.hold()
+    last = None
+    for _ in range(10):
+        rig.now += DT_NS
+        last = msgspec.structs.replace(fstate(rig.now), nav_velocity_bias_x=0.05, nav_velocity_bias_y=-0.02)
+        rig.ctrl.tick(last, moving_nav(rig.now, vx=0.05, vy=-0.02), rig.now)
+    assert last is not None
+    assert (rig.ctrl.coaster.bias_x, rig.ctrl.coaster.bias_y) == (0.05, -0.02)
+    out = Outage(rig, last).run(1.5, vx=0.05, vy=-0.02)
+    assert out.status.hovering_reason.startswith("coasting")
+    assert out.status.error_xy < 0.01, out.status.error_xy  # the bias removed: still at the target
+    # Without it the same navdata is a 0.054 m/s drift: ~8 cm in 1.5 s (less the velocity filter's lag).
+    rig0 = Rig(ControlConfig(coast=CoastConfig(fusion_velocity_bias=False)))
+    rig0.hold()
+    for _ in range(10):
+        rig0.now += DT_NS
+        last = msgspec.structs.replace(fstate(rig0.now), nav_velocity_bias_x=0.05, nav_velocity_bias_y=-0.02)
+        rig0.ctrl.tick(last, moving_nav(rig0.now, vx=0.05, vy=-0.02), rig0.now)
+    out0 = Outage(rig0, last).run(1.5, vx=0.05, vy=-0.02)
+    assert out0.status.error_xy > 0.04, out0.status.error_xy
 
 
 def test_stale_navdata_too_hovers_as_before() -> None:

@@ -16,6 +16,7 @@ import pytest
 from schemas.navdata import Navdata
 from services.fusion.config import FusionConfig
 from services.fusion.core import FusionCore
+from services.fusion.model import BX, BY
 from services.fusion.simdata import SimRun, feed, rescale_map, simulate
 
 CHI2_3DOF_95 = (0.2158, 9.3484)  # two-sided 95 % band of a χ²(3) variable
@@ -106,6 +107,15 @@ def test_disturbance_states_improve_the_prediction(flight: SimRun, fused: Replay
     without = replay(flight, FusionConfig(disturbance_states=False, wind_states=False))
     assert fused.predicted_velocity_rms < 0.9 * without.predicted_velocity_rms
     assert fused.predicted_position_rms < without.predicted_position_rms
+
+
+def test_the_published_state_carries_the_navdata_velocity_bias_states(fused: Replay) -> None:
+    # Control's coasting subtracts them from navdata's velocity (services/control/coast.py).
+    core = fused.core
+    st = core.state_at(core.filter_time_ns())
+    assert (st.nav_velocity_bias_x, st.nav_velocity_bias_y) == (core.filter.x[BX], core.filter.x[BY])
+    assert max(abs(st.nav_velocity_bias_x), abs(st.nav_velocity_bias_y)) < 0.15  # [m/s] 5σ of the bias prior
+    assert (st.nav_velocity_bias_x, st.nav_velocity_bias_y) != (0.0, 0.0)
 
 
 def test_scale_converges_from_a_map_20_percent_wrong(flight: SimRun) -> None:
