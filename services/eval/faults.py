@@ -68,7 +68,7 @@ from schemas import (
     topics,
 )
 from services.eval.garbage import BusGarbage
-from services.eval.hold import HOLD_POINT_WINDOW_S, _free_port, _spawn, _stop
+from services.eval.hold import _free_port, _spawn, _stop, hold_point_xy
 from services.link.convert import command_to_pcmd
 from services.ops.mission import take_off_and_hold
 from services.supervisor.supervisor import ServiceSpec, Supervisor, dronestab_argv
@@ -449,8 +449,7 @@ def _fly(
         row.message = "no ground truth"
         return None
     t_last = truths[-1].t_sample_ns
-    recent = [t.T_world_body.position for t in truths if t.t_sample_ns >= t_last - int(HOLD_POINT_WINDOW_S * 1e9)]
-    hold_xy = (float(np.mean([p.x for p in recent])), float(np.mean([p.y for p in recent])))
+    hold_xy = hold_point_xy(truths)
     # The same measure over the settled hold before the fault: what the hold wanders without one.
     settled = [t.T_world_body.position for t in truths if t.t_sample_ns >= t_last - int((opts.settle_s - 1.0) * 1e9)]
     row.baseline_worst_m = max(math.hypot(p.x - hold_xy[0], p.y - hold_xy[1]) for p in settled)

@@ -96,6 +96,14 @@ class RunResult:
     track: list[tuple[float, float, float]] = field(default_factory=list)  # (t after push [s], x, y)
 
 
+def hold_point_xy(truths: list[SimTruth]) -> tuple[float, float]:
+    """[m] The hold point: the mean true horizontal position over the last `HOLD_POINT_WINDOW_S` of `truths` (body
+    samples, time order) — one sample would carry the turbulence wander of that instant into every later error."""
+    t_last = truths[-1].t_sample_ns
+    recent = [t.T_world_body.position for t in truths if t.t_sample_ns >= t_last - int(HOLD_POINT_WINDOW_S * 1e9)]
+    return float(np.mean([p.x for p in recent])), float(np.mean([p.y for p in recent]))
+
+
 def hold_metrics(t_rel_s: np.ndarray, err_m: np.ndarray, settle_band_m: float) -> dict[str, float]:
     """The experiment's figures from the horizontal error to the hold point over the window after the push:
     `error_after_m` (its last sample, the paper's figure), `rms_m`, `max_excursion_m`, and `settle_s` (time after
@@ -202,11 +210,8 @@ def _fly(opts: HoldOptions, mode: str, seed: int, bus: Bus) -> RunResult:
             truths.append(t)
     if not truths:
         return RunResult(mode, seed, False, "no ground truth")
-    # The hold point: where the drone hovered before the push — the mean of the true position over the last
-    # `HOLD_POINT_WINDOW_S` (one sample would carry the turbulence wander of that instant into every later error).
-    t_last = truths[-1].t_sample_ns
-    recent = [t.T_world_body.position for t in truths if t.t_sample_ns >= t_last - int(HOLD_POINT_WINDOW_S * 1e9)]
-    hold_point = Vec3(float(np.mean([p.x for p in recent])), float(np.mean([p.y for p in recent])), 0.0)
+    # The hold point: where the drone hovered before the push.
+    hold_point = Vec3(*hold_point_xy(truths), 0.0)
     push = bus.request("push", OpsRequest(verb="push", dx=0.0, dy=opts.push_m, timeout_s=2.0), timeout_s=3.0)
     if not push.ok:
         return RunResult(mode, seed, False, f"push: {push.message}")

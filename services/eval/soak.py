@@ -42,7 +42,7 @@ import numpy as np
 
 from dronestab.bus import Bus, BusOptions
 from schemas import ControlStatus, MapUpdate, OpsRequest, SimTruth
-from services.eval.hold import HOLD_POINT_WINDOW_S, _free_port
+from services.eval.hold import _free_port, hold_point_xy
 from services.ops.mission import SETTLE_S, take_off_and_hold
 from services.supervisor.supervisor import ServiceSpec, Supervisor, dronestab_argv
 
@@ -377,9 +377,7 @@ def run_soak(opts: SoakOptions, work: Path, say: Any = print) -> SoakResult:
         if not truths:
             res.message = "no ground truth"
             return res
-        t_last = truths[-1].t_sample_ns
-        recent = [t.T_world_body.position for t in truths if t.t_sample_ns >= t_last - int(HOLD_POINT_WINDOW_S * 1e9)]
-        hold_xy = (float(np.mean([p.x for p in recent])), float(np.mean([p.y for p in recent])))
+        hold_xy = hold_point_xy([t for t in truths if not t.camera_exposure] or truths)
         _drain(status_q)
         say(f"soak: holding at ({hold_xy[0]:.3f}, {hold_xy[1]:.3f}) m for {opts.minutes:g} min; a line per "
             f"{opts.window_s:.0f} s window")  # fmt: skip

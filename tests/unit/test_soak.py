@@ -109,3 +109,18 @@ def test_the_stack_is_up_s_services(tmp_path: Path) -> None:
     oracle = stack_specs(SoakOptions(mode="oracle"), "127.0.0.9", tmp_path)
     assert [s.name for s in oracle] == ["sim", "link", "fusion", "control"]
     assert "--oracle-vision" in oracle[0].argv and "--no-video" in oracle[1].argv
+
+
+def test_the_hold_point_is_the_mean_truth_over_the_last_window() -> None:
+    # Shared by eval hold, faults and soak: 1 s at (5, 5) then 2 s at (1, 2) (30 Hz): only the last 2 s count.
+    from schemas.geometry import Pose, Vec3
+    from schemas.sim_truth import SimTruth
+    from services.eval.hold import HOLD_POINT_WINDOW_S, hold_point_xy
+
+    def at(t_s: float, x: float, y: float) -> SimTruth:
+        return SimTruth(t_sample_ns=round(t_s * 1e9), T_world_body=Pose(position=Vec3(x, y, 1.0)))
+
+    truths = [at(k / 30, 5.0, 5.0) for k in range(30)] + [at(1.0 + k / 30, 1.0, 2.0 + (k % 2) * 0.1) for k in range(61)]
+    assert HOLD_POINT_WINDOW_S == 2.0
+    x, y = hold_point_xy(truths)
+    assert x == pytest.approx(1.0) and y == pytest.approx(2.05, abs=0.002)
