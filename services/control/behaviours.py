@@ -378,14 +378,38 @@ class Goto(Behaviour):
 
 
 class BaselineMove(Goto):
-    """Move `right_m` to the right of where it starts (body −y at the starting yaw) and `up_m` up, same yaw."""
+    """Move `right_m` to the right of where it starts (body −y at the starting yaw) and `up_m` up, same yaw. With
+    `max_extra_s` it is done (ok) at the latest that long after its reference reached the goal, arrived or not: the
+    map initialisation measures the move the filter saw, it needs no exact goal, and a long wait lets the
+    navdata-only displacement drift."""
 
     def __init__(
-        self, right_m: float, cfg: GotoConfig, *, speed_m_s: float, uses_vision: bool, mode: str, up_m: float = 0.0
+        self,
+        right_m: float,
+        cfg: GotoConfig,
+        *,
+        speed_m_s: float,
+        uses_vision: bool,
+        mode: str,
+        up_m: float = 0.0,
+        max_extra_s: float | None = None,
     ) -> None:
         super().__init__(None, cfg, speed_m_s=speed_m_s, uses_vision=uses_vision, mode=mode)
         self.right_m = right_m
         self.up_m = up_m
+        self.max_extra_s = max_extra_s
+
+    def update(self, state: FusionState, now_ns: int) -> Step:
+        step = super().update(state, now_ns)
+        if self.max_extra_s is None or isinstance(step, Done) or self._start is None:
+            return step
+        took = (now_ns - self._t0) / NS_PER_S
+        if took >= self._profile.duration + self.max_extra_s:
+            p, g = state.predicted, self.goal
+            assert g is not None
+            off = math.sqrt((g.x - p.x) ** 2 + (g.y - p.y) ** 2 + (g.z - p.z) ** 2)
+            return Done(True, f"moved for {took:.1f} s, {off:.3f} m from the goal (not waited for)")
+        return step
 
     def _goal_for(self, here: StateVector) -> Target:
         if self.goal is not None:
@@ -521,6 +545,7 @@ def init_program_steps(port: OpsPort, init: InitConfig, goto: GotoConfig) -> lis
             goto,
             speed_m_s=init.baseline_speed_m_s,
             up_m=init.baseline_up_m,
+            max_extra_s=init.baseline_max_extra_s,
             **settle,  # type: ignore[arg-type]
         ),
         Settle(init.settle_min_s, init.settle_max_s, init.settle_speed_m_s, **settle),  # type: ignore[arg-type]

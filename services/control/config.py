@@ -220,6 +220,12 @@ class InitConfig:
     measured: a 25 cm true move read as 17 cm), as tum_ardrone's autoInit climbs for the same reason. [tum]"""
     baseline_speed_m_s: float = tunable(0.1, "m/s", 0.02, 1.0)
     """[m/s] 0.02–1. Speed of the baseline move. [estimate] slow: navdata-only dead reckoning is good over ~1 s."""
+    baseline_max_extra_s: float = tunable(1.0, "s", 0.0, 60.0)
+    """[s] 0–60. The baseline move ends at the latest this long after its reference reached the goal, arrived or not
+    (keyframe 2 takes the move the filter saw, so a goal missed by a few cm costs nothing). [measured] in-process,
+    house-frontage (1 m/s wind, gusts), 5 seeds: waiting for the arrival (within 8 cm and 0.1 m/s, 3-D, the filter's
+    vertical speed lagging the gusts) made the move last 3-10 s (6-40 s without the wind feed-forward; on the bus 22
+    s), and the navdata-only displacement that is the prior of the init drifts ~0.06 m per √s (the velocity bias)."""
     keyframe_timeout_s: float = tunable(15.0, "s", 0.2, 30.0)
     """[s] 0.2–30. An ops/keyframe without a reply after this fails the manoeuvre; the second one's reply waits for
     the mapper's initialisation (LK, E and H, bundle adjustment): measured 1–4 s with the whole stack on 2 cores, so
@@ -320,22 +326,22 @@ class ControlConfig:
     disturbance_ff_gain: float = tunable(1.0, "-", 0.0, 1.5)
     """[-] 0–1.5. Fraction of the estimated disturbance cancelled. [physics] 1: the Kalman mean is the best guess;
     less only if the estimate were noisier than the disturbance."""
-    disturbance_ff_max_u: float = tunable(0.25, "u", 0.0, 1.0)
-    """[u] 0–1. The feed-forward's length (the x/y pair as a vector) never exceeds this (3° of tilt at 12° per u,
-    0.51 m/s²: ten times the indoor turbulence, a push by hand is not a disturbance to lean into). [estimate]"""
-    disturbance_ff_max_sigma_m_s2: float = tunable(0.038, "m/s²", 0.001, 5.0)
+    disturbance_ff_max_u: float = tunable(0.4, "u", 0.0, 1.0)
+    """[u] 0–1. The feed-forward's length (the x/y pair as a vector) never exceeds this (4.8° of tilt at 12° per u,
+    0.82 m/s²: a 1 m/s wind's drag is ~0.6 m/s², which the former 0.25 (0.51 m/s²) cut short; a push by hand is not
+    a disturbance to lean into). [estimate]"""
+    disturbance_ff_max_sigma_m_s2: float = tunable(0.1, "m/s²", 0.001, 5.0)
     """[m/s²] 0.001–5. Feed-forward only while both disturbance standard deviations (FusionState.disturbance_var_x/y)
-    are below this: the estimate must have learnt something. [tuned] fusion's prior is 0.04 m/s²
-    (FusionConfig.disturbance_sigma_m_s2), which the variance relaxes back to without measurements; holding on
-    vision it stays at 0.033–0.037 m/s². Measured 2026-12 (in-process hold, oracle): 0.045 before the wind states,
-    0.063 with them (the variance of d + c_drag·w, indoors and in house-frontage), so the feed-forward is off in
-    both; a gate of 0.08 (on) held no better: error after 0.111 m against 0.105 in house-frontage (seeds 0-2),
-    0.026 against 0.020 in college-room (seeds 0-4; rms 0.045 both): left as it is until the feed-forward is
-    re-tuned for the wind force."""
-    disturbance_ff_shrink_sigmas: float = tunable(0.0, "sigmas", 0.0, 10.0)
+    are below this: the estimate must have learnt something — the wind's prior (FusionConfig.wind_sigma_m_s 1 m/s)
+    alone is 0.58 m/s² of drag σ. Holding, the σ of d + c_drag·w is ~0.063 m/s² (indoors and in house-frontage);
+    what is within it is shrunk away (`disturbance_ff_shrink_sigmas`). [measured] 2026-12, in-process hold (oracle,
+    seeds 0-4, shrink 1, max 0.4 u): house-frontage error after 0.076 -> 0.060 m (rms 0.092 -> 0.079), college-room
+    0.022 -> 0.020 (rms 0.044 both); the former gate 0.038 kept it off in both."""
+    disturbance_ff_shrink_sigmas: float = tunable(1.0, "sigmas", 0.0, 10.0)
     """[sigmas] 0–10. Each axis's estimate d is flown as d·d²/(d² + (k·σ)²), σ its standard deviation (0: as it
-    is): an estimate well above its σ (a steady wind) is cancelled whole, one within it (indoor turbulence) mostly
-    left to the feedback, so the estimate's noise is not flown."""
+    is): an estimate well above its σ (a steady wind's ~0.6 m/s²) is cancelled whole, one within it (indoor
+    turbulence, ~0.02) mostly left to the feedback, so the estimate's noise is not flown. [measured] house-frontage
+    in-process (as above): k 1 -> 0.060 m, k 2 -> 0.064."""
     model: ModelConfig = field(default_factory=ModelConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     coast: CoastConfig = field(default_factory=CoastConfig)

@@ -18,7 +18,8 @@ at the predicted time, with variances; with fusion's wind states it includes the
 drone leans into a steady wind). The law adds the tilt that cancels it, −atan(gain·d/g)/euler_angle_max per
 world axis (clamped as a vector to `disturbance_ff_max_u`), to the x/y outputs before the rotation into the body, so a
 steady push leaves no PD offset and a gust is answered before it has moved the drone. It is off while either
-variance is above `disturbance_ff_max_sigma_m_s2`² or absent (0: an older fusion).
+variance is above `disturbance_ff_max_sigma_m_s2`² or absent (0: an older fusion); below, each axis is shrunk by
+d²/(d² + (k·σ)²) (`disturbance_ff_shrink_sigmas`, `shrunk`): a wind's drag passes whole, indoor noise mostly not.
 
 When the fusion state carries no real prediction (predicted not ahead of now by `min_prediction_lead_s`), the
 slower `xy_unpredicted` gains fly: the loop then carries the whole measurement delay (tune.py).
@@ -176,6 +177,16 @@ class HoldLaw:
             error_z=ez,
             error_yaw=eyaw,
         )
+
+
+def shrunk(d: float, var: float, k_sigmas: float) -> float:
+    """[m/s²] An estimate `d` with variance `var` shrunk towards 0 by d²/(d² + k²·var) (Wiener-like; `k_sigmas` 0:
+    unchanged): one well above its σ (a steady wind's drag, ~0.6 m/s² against σ ~0.06) passes whole, one within its
+    σ (indoor turbulence, ~0.02) is mostly left to the feedback, so its noise is not flown."""
+    s2 = k_sigmas * k_sigmas * max(var, 0.0)
+    if s2 <= 0.0:
+        return d
+    return d * d * d / (d * d + s2)
 
 
 @dataclass(frozen=True, slots=True)
@@ -467,7 +478,9 @@ class Controller:
         limit = cfg.disturbance_ff_max_sigma_m_s2**2
         if not (vx <= limit and vy <= limit):
             return None
-        return state.disturbance_x, state.disturbance_y
+        return shrunk(state.disturbance_x, vx, cfg.disturbance_ff_shrink_sigmas), shrunk(
+            state.disturbance_y, vy, cfg.disturbance_ff_shrink_sigmas
+        )
 
     def _fly(self, state: FusionState, out: Fly, dt: float, now_ns: int, note: str = "") -> TickOutput:
         lead_s = (state.t_predicted_ns - now_ns) / NS_PER_S

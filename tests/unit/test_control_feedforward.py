@@ -50,9 +50,10 @@ def _nav(now: int) -> Navdata:
                    battery_pct=80.0, altitude=1.0)  # fmt: skip
 
 
-def fly(d: tuple[float, float], *, yaw: float = 0.0, var: tuple[float, float] = (0.03**2, 0.03**2),
+def fly(d: tuple[float, float], *, yaw: float = 0.0, var: tuple[float, float] = (1e-4**2, 1e-4**2),
         cfg: ControlConfig | None = None) -> tuple[float, float]:  # fmt: skip
-    """(roll, pitch) a controller holding exactly where the drone is commands under disturbance d [m/s²]."""
+    """(roll, pitch) a controller holding exactly where the drone is commands under disturbance d [m/s²] (by default
+    known to 0.1 mm/s², so the shrink of ControlConfig.disturbance_ff_shrink_sigmas leaves it whole)."""
     ctrl = Controller(cfg or ControlConfig(), FakePort())
     now = T0
     st = _state(now, yaw, d, var)
@@ -130,11 +131,11 @@ def test_feed_forward_adds_to_the_position_feedback() -> None:
     ctrl.tick(_state(now, 0.0, (0.0, 0.0), (0.0, 0.0)), _nav(now), now)
     assert ctrl.request(OpsRequest(verb="hold"), now).accepted
     now += DT_NS
-    st = _state(now, 0.0, (0.1, 0.0), (0.02**2, 0.02**2))
+    st = _state(now, 0.0, (0.1, 0.0), (1e-4**2, 1e-4**2))
     st = msgspec.structs.replace(st, predicted=StateVector(x=-0.02, z=1.0))  # 2 cm behind the target
     out = ctrl.tick(st, _nav(now), now)
     assert out.command is not None
-    assert out.command.pitch == pytest.approx(cfg.xy.kp * 0.02 - cancel_u(0.1), rel=1e-6)
+    assert out.command.pitch == pytest.approx(cfg.xy.kp * 0.02 - cancel_u(0.1), abs=1e-6)
 
 
 def test_fusion_state_without_the_disturbance_fields_still_decodes() -> None:
