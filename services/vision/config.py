@@ -105,6 +105,36 @@ class TrackerConfig:
     # [s] the per-point found/attempted counts since the last report go to the mapper (`vision/stats`) this often;
     # it culls the points the tracker keeps failing to find (MapperConfig.cull_min_attempts / cull_min_found_ratio)
     stats_period_s: float = tunable(1.0, "s", 0.1, 60.0)
+    # --- frozen picture (freeze.py) ---------------------------------------------------------------------------------
+    # A tracked frame is reported lost while its roll/pitch stays still although navdata says the drone turned
+    # (a stalled camera repeating its picture). Measured on the simulator: no false detection in the college-room
+    # hold with push (two recordings, ~950 frames, offline) nor in eval hold --mode vision college-room, gymnasium
+    # and bare-wall (1 seed each, ~1570 tracked frames); 1-4 s freezes detected 0.18-0.44 s after the first frozen
+    # exposure (offline); eval faults --fault video-freeze seeds 0-2: vision/pose lost 0.35-0.50 s after the
+    # injection (the ~0.2 s of video latency included), tracking back 0.57-0.79 s after the picture returned.
+    freeze_detection: bool = choice(True, (True, False))
+    freeze_window_s: float = tunable(0.4, "s", 0.1, 3.0)  # the frames compared: those of the last window_s
+    freeze_min_frames: int = tunable(7, "frames", 3, 100)  # fewer in the window: no decision (the verdict stays)
+    # [ms] the navdata roll/pitch at a frame's exposure: the mean within +- this (0: interpolated). Vision - navdata
+    # about the window's mean, per axis: 0.084 deg interpolated, 0.047 at +-25 ms, 0.040 at +-50 ms.
+    freeze_attitude_half_window_ms: float = tunable(25.0, "ms", 0.0, 200.0)
+    # [deg] the navdata attitude's noise as read above (sim, 200 Hz navdata: 0.036 deg; raise it for 15 Hz demo
+    # navdata, where one sample carries the firmware's ~0.1 deg)
+    freeze_nav_sigma_deg: float = tunable(0.05, "deg", 0.001, 5.0)
+    # [-] navdata's spread in the window must be this many times what its noise alone gives (energy, chi-square with
+    # 2 (n - 1) dof): below it nothing is decided, so a drone that does not turn is never declared frozen. Hold:
+    # passed by 96 % of the 0.4 s windows at 4 (navdata spread 0.15-0.45 deg RMS, 1st-99th percentile).
+    freeze_min_motion_ratio: float = tunable(4.0, "-", 1.0, 1000.0)
+    # [-] frozen when the picture's attitude spread (energy) is below this fraction of navdata's (0.25: half the
+    # amplitude). Tracking: >= 0.39 in 99.9 % of hold windows; frozen: 0.000-0.01.
+    freeze_still_ratio: float = tunable(0.25, "-", 0.01, 0.9)
+    # [-] frozen ends when the picture follows navdata again: (vision - navdata) energy below this fraction of
+    # navdata's (tracking: <= 0.35 in 99.9 % of hold windows) ...
+    freeze_follow_ratio: float = tunable(0.5, "-", 0.01, 0.99)
+    # ... or when for freeze_release_s every decided window showed the picture turning by at least this fraction of
+    # navdata's energy (moving, but not consistently with navdata: fusion's own checks then judge the poses)
+    freeze_moving_ratio: float = tunable(0.5, "-", 0.02, 100.0)
+    freeze_release_s: float = tunable(1.0, "s", 0.1, 30.0)  # [s] see freeze_moving_ratio
     # --- relocalisation ---------------------------------------------------------------------------------------------
     # lost this many frames in a row: try the relocaliser
     relocalise_after_lost_frames: int = tunable(1, "frames", 1, 1000)
@@ -127,6 +157,8 @@ class TrackerConfig:
         check("lost_found_fraction", 0.0, self.good_found_fraction)
         check("min_inliers_good", self.min_inliers_tracking, 10000)
         check("thumbnail_level", 0, self.pyramid_levels - 1)
+        if self.freeze_moving_ratio <= self.freeze_still_ratio:
+            raise ValueError("TrackerConfig.freeze_moving_ratio must exceed freeze_still_ratio")
         if len(self.keyframe_max_corners) < self.pyramid_levels or min(self.keyframe_max_corners) < 1:
             raise ValueError(f"keyframe_max_corners {self.keyframe_max_corners}: one count >= 1 per pyramid level")
 

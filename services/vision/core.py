@@ -14,6 +14,9 @@ paper's map initialisation as a small state machine driven by `ops/keyframe`:
   answer (`MapUpdate.event` "init" or "init_failed" with the reason); a failed initialisation starts over;
 - with a map, every frame is tracked; a keyframe candidate goes to the mapper when the tracker wants one and the
   previous candidate has arrived in the map (one in flight), and on request.
+- every tracked frame's roll/pitch goes, with navdata's at its exposure, to the frozen-picture detector (freeze.py):
+  while the picture stands still although navdata says the drone turned (a stalled camera), the frame's pose is
+  reported `lost` (with the stale pose; the reason in the log and `stats.last_error`) and no keyframe is taken;
 - the points each tracked frame (not a lost one: it searched from a wrong pose) searched and found are counted;
   `point_stats()` hands the counts gathered since its previous call to the mapper (`vision/stats`; the service calls
   it every `TrackerConfig.stats_period_s`), which culls the points the tracker keeps failing to find. A map update
@@ -31,6 +34,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Literal
 
+import msgspec
 import numpy as np
 import numpy.typing as npt
 
@@ -43,6 +47,7 @@ from schemas.point_stats import PointStats
 from schemas.vision_pose import VisionPose
 from services.vision.camera import R_BODY_CAM_ARDRONE2
 from services.vision.config import TrackerConfig
+from services.vision.freeze import FreezeDetector, roll_pitch_of
 from services.vision.map import Camera, Keyframe, Map
 from services.vision.mapsync import apply_update, pose_msg
 from services.vision.sample_history import SampleHistory
@@ -115,6 +120,8 @@ class CoreStats:
     dropped_points: int = 0
     fusion_priors: int = 0  # frames tracked from a fusion prior
     keyframes_disagreeing: int = 0  # keyframe candidates withheld: the tracked pose disagreed with the filter
+    frozen: int = 0  # tracked frames reported lost: the picture stood still while navdata turned (freeze.py)
+    freezes: int = 0  # times a frozen picture was detected
     last_error: str = ""
     stage_ms: dict[str, list[float]] = field(default_factory=dict)
 
@@ -148,6 +155,9 @@ class TrackerCore:
         self._next_kf_id = 0
         self._in_flight: tuple[int, float] | None = None  # (candidate id, monotonic time sent)
         self._last_pose: TrackResult | None = None
+        cfg = self.tracker.config
+        self.freeze = FreezeDetector.from_config(cfg) if cfg.freeze_detection else None
+        self._freeze_map = self.map.reset_counter  # the map the freeze window's poses are in
         # Point statistics since the last report: searched / found ids per tracked frame, and on which map.
         self._stat_attempted: list[npt.NDArray[np.int64]] = []
         self._stat_found: list[npt.NDArray[np.int64]] = []
@@ -238,18 +248,47 @@ class TrackerCore:
             self.stats.tracked += 1
         if res.relocalised:
             self.stats.relocalised += 1
+        frozen = self._frozen(res, t_sample_ns)
         candidate = None
         if self._in_flight is not None and time.monotonic() - self._in_flight[1] > self.init_cfg.max_candidate_wait_s:
             log.warning("keyframe candidate %d never reached the map: giving up on it", self._in_flight[0])
             self.store.pop(self._in_flight[0], None)
             self._in_flight = None
-        if res.keyframe_wanted and self._in_flight is None:
+        if res.keyframe_wanted and self._in_flight is None and not frozen:
             if self._agrees_with_filter(res.T_world_cam, prior):
                 candidate = self._candidate(res.T_world_cam, "auto", res)
             else:
                 self.stats.keyframes_disagreeing += 1
         self._last_pose = res
-        return self._pose(res, t_sample_ns, frame_number), candidate
+        pose = self._pose(res, t_sample_ns, frame_number)
+        if frozen:  # a lost report with the (stale) pose: fusion holds on navdata (the reason is in the log)
+            pose = msgspec.structs.replace(pose, quality="lost")
+        return pose, candidate
+
+    def _frozen(self, res: TrackResult, t_ns: int) -> bool:
+        """Feed the frozen-picture detector (freeze.py) this frame's roll/pitch and navdata's at its exposure; True
+        while it says the picture is frozen."""
+        det = self.freeze
+        if det is None:
+            return False
+        if self._freeze_map != self.map.reset_counter:
+            det.reset()
+            self._freeze_map = self.map.reset_counter
+        if res.quality == "lost":
+            return det.frozen
+        half_ns = int(self.tracker.config.freeze_attitude_half_window_ms * 1e6)
+        nav = self._nav_history.at(t_ns, half_ns)
+        vis = roll_pitch_of(res.T_world_cam[:3, :3] @ R_BODY_CAM_ARDRONE2.T)
+        check = det.update(t_ns, vis, None if nav is None else (float(nav[0]), float(nav[1])))
+        if check.changed and check.frozen:
+            self.stats.freezes += 1
+            self.stats.last_error = "frozen picture: " + check.describe()
+            log.warning("vision: the picture is frozen, reporting lost: %s", check.describe())
+        elif check.changed:
+            log.warning("vision: the picture moves again (%s): tracking resumes", check.describe())
+        if check.frozen:
+            self.stats.frozen += 1
+        return check.frozen
 
     def _count(self, res: TrackResult, t_sample_ns: int) -> None:
         if self._stat_reset != self.map.reset_counter:  # counts of an older map are worthless
@@ -454,6 +493,8 @@ class TrackerCore:
         last = self._last_pose
         if last is None or last.quality == "lost":
             return KeyframeOutcome(False, "tracking is lost: no keyframe from this frame")
+        if self.freeze is not None and self.freeze.frozen:
+            return KeyframeOutcome(False, "the picture is frozen (it stands still while navdata turns): no keyframe")
         c = self._candidate(last.T_world_cam, "request", last)
         return KeyframeOutcome(True, f"keyframe {c.keyframe_id if c else '?'} sent to the mapper", c)
 

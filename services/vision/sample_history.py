@@ -6,12 +6,12 @@ bus ~60 ms after its sample, video ~120 ms after its exposure (plus decoding), s
 is processed was sampled 90-170 ms after that frame's exposure (measured on the bus, gymnasium, issue 6), and a
 drone still tilting at 3-5 deg/s carries 0.3-0.5 deg of error into the relative rotation between the keyframes.
 
-`SampleHistory.at(t_ns, half_window_ns)`: the mean of the samples within +-half_window_ns of `t_ns` when the
-history covers that whole window (white navdata noise averages out; a linear change keeps its centre value), else the
-linear interpolation between the two samples around `t_ns`; None when `t_ns` lies outside the history (nothing
-is extrapolated). Columns listed in `angle_columns` [rad] are unwrapped as samples arrive (a yaw crossing +-pi
-reads as a continuous angle). Samples must arrive in time order; one not newer than the newest is ignored (the
-same latest-value message seen twice).
+`SampleHistory.at(t_ns, half_window_ns)`: the mean of the samples within +-half_window_ns of `t_ns` when the history
+covers that whole window and holds a sample in it (white navdata noise averages out; a linear change keeps its
+centre value), else the linear interpolation between the two samples around `t_ns`; None when `t_ns` lies outside
+the history (nothing is extrapolated). Columns listed in `angle_columns` [rad] are unwrapped as samples arrive (a
+yaw crossing +-pi reads as a continuous angle). Samples must arrive in time order; one not newer than the newest is
+ignored (the same latest-value message seen twice).
 
 Thread-safety: none; its owner (TrackerCore) is called from one thread.
 """
@@ -73,8 +73,10 @@ class SampleHistory:
         t = np.fromiter(self._t, dtype=np.int64, count=len(self._t))
         v = np.stack(self._v)
         if half_window_ns > 0 and t[0] <= t_ns - half_window_ns and t_ns + half_window_ns <= t[-1]:
-            out: FloatArray = v[np.abs(t - t_ns) <= half_window_ns].mean(axis=0)
-            return out
+            inside = np.abs(t - t_ns) <= half_window_ns
+            if inside.any():  # none: a gap in the samples wider than the window (interpolated below)
+                out: FloatArray = v[inside].mean(axis=0)
+                return out
         j = int(np.searchsorted(t, t_ns, side="left"))
         if t[j] == t_ns:
             exact: FloatArray = v[j].copy()

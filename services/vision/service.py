@@ -217,9 +217,10 @@ class VisionService:
                     next_status = time.monotonic() + STATUS_PERIOD_S
                     s = self.core.stats
                     log.info(
-                        "vision: %s, frames %d tracked %d lost %d reloc %d, map %d points %d keyframes, candidates "
-                        "%d, skipped %d, stage ms %s",
-                        self.core.state, s.frames, s.tracked, s.lost, s.relocalised, len(self.core.map.points),
+                        "vision: %s, frames %d tracked %d lost %d frozen %d (%d freezes) reloc %d, map %d points %d "
+                        "keyframes, candidates %d, skipped %d, stage ms %s",
+                        self.core.state, s.frames, s.tracked, s.lost, s.frozen, s.freezes, s.relocalised,
+                        len(self.core.map.points),
                         len(self.core.map.keyframes), s.candidates, self.skipped_frames,
                         {k: round(v, 2) for k, v in self.core.median_stage_ms().items()},
                     )  # fmt: skip
