@@ -16,7 +16,9 @@ does (services/fusion/simdata.py `_navdata`), `OracleVision` (services/sim/oracl
 Fusion outage (`InprocessOptions.outage_s`, from `outage_at_s` after the push): control is handed the last state
 it got before it, as the service's latest-value slot does when fusion dies or hangs (fusion itself runs on, so
 afterwards its states come back at once, as after a SIGSTOP; a killed fusion's successor would add its note's
-uncertain moment). `outage_worst_m`: the largest error from the outage's start to the end.
+uncertain moment). Vision outage (`vision_outage_s`, from the same `outage_at_s`): no visual pose reaches fusion (a
+killed or restarting vision service, a covered lens), fusion and control run on. `outage_worst_m`: the largest error
+from the outage's start to the end.
 
 Sequence as `eval hold`: take off, wait for the filter to use vision, `hold` here, settle, take the hold point as the
 mean truth over the 2 s before the push, push `push_m` sideways (world y), measure `duration_s`. Metrics as
@@ -98,6 +100,7 @@ class InprocessOptions:
     sim: SimConfig | None = None  # None: the simulator's defaults
     outage_at_s: float = 0.0  # [s] after the push: control gets no new fusion state from then ...
     outage_s: float = 0.0  # [s] ... for this long (0: no outage)
+    vision_outage_s: float = 0.0  # [s] from `outage_at_s` after the push no visual pose reaches fusion (0: none)
 
 
 def _sim_ns(t: float) -> int:
@@ -149,7 +152,10 @@ def run_hold(seed: int, opts: InprocessOptions | None = None, scene: Scene | Non
             oracle.on_exposure(drone.camera_pose(-mid), t - mid, _sim_ns(t - mid), frame)
             frame += 1
         for pose in oracle.due(t):
-            core.on_vision(pose, _sim_ns(t))
+            if not (
+                o.vision_outage_s > 0.0 and phase == "after" and 0.0 <= t - t_push - o.outage_at_s < o.vision_outage_s
+            ):
+                core.on_vision(pose, _sim_ns(t))
         if t >= next_ctrl - 1e-9:
             next_ctrl += ctrl_period
             now = _sim_ns(t)
@@ -215,7 +221,7 @@ def run_hold(seed: int, opts: InprocessOptions | None = None, scene: Scene | Non
         filter_series=[(a[0], a[1] - a[3], a[2] - a[4]) for a in est],
         offset_series=offsets[::20],
         outage_worst_m=float(e[tr_ >= o.outage_at_s].max())
-        if o.outage_s > 0.0 and np.any(tr_ >= o.outage_at_s)
+        if max(o.outage_s, o.vision_outage_s) > 0.0 and np.any(tr_ >= o.outage_at_s)
         else math.nan,
     )
 
