@@ -263,8 +263,9 @@ def cmd_up(args: argparse.Namespace) -> int:
         link_argv.append("--no-video")
     specs.append(ServiceSpec("link", dronestab_argv(*link_argv)))
     if not args.fake_drone:
-        if not args.oracle_vision:
-            specs.append(ServiceSpec("vision", dronestab_argv("vision")))
+        if not args.oracle_vision:  # a killed vision's successor resumes the map's checkpoint (vision/checkpoint.py)
+            vision_map = str(run_dir / "vision-map.npz")
+            specs.append(ServiceSpec("vision", dronestab_argv("vision", "--resume-file", vision_map)))
         # A killed fusion's successor resumes from its estimate (services/fusion/resume.py).
         fusion_resume = str(run_dir / "fusion-resume.json")
         specs.append(ServiceSpec("fusion", dronestab_argv("fusion", "--resume-file", fusion_resume)))
@@ -415,7 +416,7 @@ def cmd_vision(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as e:
         print(f"dronestab vision: {e}", file=sys.stderr)
         return 2
-    mapper = None if args.no_mapper else mapper_argv_for(tuple(args.connect or ()), args.drone_id)
+    mapper = None if args.no_mapper else mapper_argv_for(tuple(args.connect or ()), args.drone_id, args.resume_file)
     if mapper is not None and args.secure is not None:  # the mapper joins the bus as this process did
         mapper += ["--secure", str(args.secure), *(["--identity", args.identity] if args.identity else [])]
     if mapper is not None and args.camera is not None:
@@ -427,9 +428,8 @@ def cmd_vision(args: argparse.Namespace) -> int:
     tracker = _deployment(args).tracker
     stop = _stop_event()
     with Bus.open(opts, args.drone_id, SERVICE_NAME) as bus:  # type: ignore[arg-type]
-        return run_vision(
-            bus, duration_s=args.duration, stop=stop, mapper_argv=mapper, camera=camera, tracker_config=tracker
-        )
+        return run_vision(bus, duration_s=args.duration, stop=stop, mapper_argv=mapper, camera=camera,
+                          tracker_config=tracker, resume_file=args.resume_file)  # fmt: skip
 
 
 def _vision_camera(args: argparse.Namespace) -> object:
@@ -462,6 +462,7 @@ def cmd_vision_mapper(args: argparse.Namespace) -> int:
             camera=camera,
             mapper_config=d.mapper,
             init_config=d.vision_init,
+            resume_file=args.resume_file,
         )
 
 
@@ -793,6 +794,8 @@ def build_parser() -> argparse.ArgumentParser:
     vis = sub.add_parser("vision", help="the visual tracker (and the mapper process it starts): video → vision/pose")
     vis.add_argument("--duration", type=float, help="[s] stop after this long")
     vis.add_argument("--no-mapper", action="store_true", help="do not start the mapper process (run it yourself)")
+    vis.add_argument("--resume-file", type=Path, metavar="FILE.npz",
+                     help="the map's checkpoint (the mapper writes it); a restarted vision resumes it")  # fmt: skip
     for vp in (vis,):
         vp.add_argument("--camera", type=Path, metavar="FILE.yaml", help="calibration (`vision calibrate`)")
         vp.add_argument("--camera-model", choices=("fov", "radtan"), default="fov", help="which model of --camera")
@@ -802,6 +805,8 @@ def build_parser() -> argparse.ArgumentParser:
     vmap = vis_sub.add_parser("mapper", help="the mapper process: keyframes → map, bundle adjustment in GTSAM")
     vmap.add_argument("--duration", type=float, help="[s] stop after this long")
     vmap.add_argument("--watch-parent", action="store_true", help="exit when the process that started it exits")
+    vmap.add_argument("--resume-file", type=Path, metavar="FILE.npz",
+                      help="start from the map's checkpoint here if fresh, and keep writing it")  # fmt: skip
     vmap.add_argument("--camera", type=Path, metavar="FILE.yaml", help="calibration (`vision calibrate`)")
     vmap.add_argument("--camera-model", choices=("fov", "radtan"), default="fov", help="which model of --camera")
     _add_bus_args(vmap)

@@ -273,11 +273,14 @@ def _services(plan: Plan, opts: FaultOptions, address: str, fault_log: Path, wor
     link = ["link", "--drone", address, "--navdata-mode", "full"] + ([] if video else ["--no-video"])
     control = ["control", *plan.control_args]
     fusion = ["fusion"]
-    if plan.process:  # as `dronestab up` runs them: a restarted control / fusion resumes from its note
+    if plan.process:  # as `dronestab up` runs them: a restarted control / fusion resumes from its note ...
         control += ["--resume-file", str(work / f"{plan.name}.control-resume.json")]
         fusion += ["--resume-file", str(work / f"{plan.name}.fusion-resume.json")]
+    vision = ["vision"]
+    if plan.process:  # ... and a restarted vision (or its mapper) resumes the map's checkpoint
+        vision += ["--resume-file", str(work / f"{plan.name}.vision-map.npz")]
     out = [("sim", sim), ("link", link), ("fusion", fusion), ("control", control)]
-    return out + ([("vision", ["vision"])] if opts.mode == "vision" else [])
+    return out + ([("vision", vision)] if opts.mode == "vision" else [])
 
 
 def run_fault(plan: Plan, opts: FaultOptions, work: Path, say: Any = print) -> FaultRow:

@@ -19,6 +19,9 @@ paper's map initialisation as a small state machine driven by `ops/keyframe`:
   it every `TrackerConfig.stats_period_s`), which culls the points the tracker keeps failing to find. A map update
   drops the stored images of keyframes the mapper no longer has (culled, or never added), so the tracker's memory
   stays bounded with the map's.
+- `resume(map)`: a restarted tracker process takes its predecessor's map from the checkpoint (checkpoint.py; its
+  keyframes built here, with their images): the mirror, the store and the reset counter, and tracks from the next
+  frame (state `tracking`; the first prior is the fusion state in this map, which fusion kept across the restart).
 
 Thread-safety: none here; the service calls it from one worker thread (and the ops handler under its lock).
 """
@@ -44,7 +47,7 @@ from schemas.vision_pose import VisionPose
 from services.vision.camera import R_BODY_CAM_ARDRONE2
 from services.vision.config import TrackerConfig
 from services.vision.map import Camera, Keyframe, Map
-from services.vision.mapsync import apply_update, pose_msg
+from services.vision.mapsync import apply_update, map_to_update, pose_msg
 from services.vision.sample_history import SampleHistory
 from services.vision.se3 import make_pose
 from services.vision.tracker import Tracker, TrackResult
@@ -192,6 +195,17 @@ class TrackerCore:
             self._in_flight = None
         elif update.event == "reset":
             self.state = "no_map"
+
+    def resume(self, m: Map, t_ns: int) -> None:
+        """Start from a checkpointed map whose keyframes this tracker built (`tracker.make_keyframe`): the store
+        holds them, the mirror is rebuilt from the map's snapshot; tracking from the next frame if it has points."""
+        self.store = dict(m.keyframes)
+        self.map.reset_counter = m.reset_counter
+        self.stats.dropped_points += apply_update(self.map, map_to_update(m, t_ns), self.store)
+        self._next_kf_id = max([self._next_kf_id, m._next_kf, *[k + 1 for k in self.store]])
+        self.tracker.reset()
+        self._in_flight = None
+        self.state = "tracking" if self.map.keyframes and self.map.points else "no_map"
 
     def _drop_init_keyframes(self) -> None:
         for kid in list(self.store):

@@ -340,6 +340,11 @@ class Mapper:
 
     # --- idle work --------------------------------------------------------------------------------------------------
 
+    def mark_adjusted(self) -> None:
+        """Count the map as globally adjusted at its current version (a resumed checkpoint: its mapper was keeping
+        it adjusted, so a restarted one does not load a loaded machine with a full solve at once)."""
+        self._global_ba_version = self.map.version
+
     def needs_global_ba(self) -> bool:
         return self.map.version != self._global_ba_version and len(self.map.keyframes) >= 2
 

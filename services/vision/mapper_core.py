@@ -19,6 +19,9 @@
   added to the map's points and the points the tracker keeps failing to find are removed at once (PTAM's bad
   points); a snapshot with event "cull" when any went, so the tracker's mirror drops them with the next frame.
   Counts for another map (reset counter) are ignored.
+- `resume(checkpoint)`: a restarted mapper takes the map of its predecessor's checkpoint (checkpoint.py): same
+  points, keyframes, version and reset counter (the next initialisation counts on from it); `map_uuid` names the
+  map (a new one per initialisation) for the checkpoint's identity.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+import uuid
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,6 +37,7 @@ import numpy as np
 from schemas.keyframe import KeyframeCandidate
 from schemas.map_update import MapUpdate
 from schemas.point_stats import PointStats
+from services.vision.checkpoint import Checkpoint
 from services.vision.init import Initialiser, build_keyframe
 from services.vision.map import Camera, Map
 from services.vision.mapper import Mapper
@@ -121,6 +126,22 @@ class MapperCore:
         self._init1: KeyframeCandidate | None = None
         self.stats = MapperStats()
         self._reset_counter = 0
+        self.map_uuid = ""  # names the current map (checkpoint.py); "" while there is none
+
+    def resume(self, ckpt: Checkpoint) -> None:
+        """Take a predecessor's checkpointed map (its reset counter too: the next initialisation counts on)."""
+        self.map = ckpt.map
+        self._reset_counter = max(self._reset_counter, ckpt.map.reset_counter)
+        self.map_uuid = ckpt.map_uuid if ckpt.map.keyframes else ""
+        self.mapper = Mapper(self.map, self.mapper_config) if self.map.keyframes else None
+        if self.mapper is not None:
+            self.mapper.mark_adjusted()  # the next change, not the restart, calls for a global solve
+        self._init1 = None
+        self.initialiser.reset()
+
+    def snapshot(self, t_ns: int, message: str = "") -> MapUpdate | None:
+        """The current map as a "snapshot" update (None without a map)."""
+        return self._update(t_ns, "snapshot", message) if self.mapper is not None else None
 
     def _image(self, c: KeyframeCandidate) -> np.ndarray:
         if (c.width, c.height) != (self.camera.width, self.camera.height):
@@ -155,6 +176,7 @@ class MapperCore:
             self._reset_counter += 1
             self.map = Map(reset_counter=self._reset_counter)
             self.mapper = None
+            self.map_uuid = ""
             self._init1 = c
             R = pose_matrix(c.T_map_cam)[:3, :3]
             n = self.initialiser.start(image, self.camera, R, frame_number=c.frame_number, t_sample_ns=c.t_sample_ns)
@@ -212,6 +234,7 @@ class MapperCore:
             m.version = max(m.version, 1)
             self.map = m
             self.mapper = Mapper(m, self.mapper_config)
+            self.map_uuid = uuid.uuid4().hex
             self.stats.inits += 1
             msg = (f"{len(m.points)} points from {res.n_inliers} inliers, baseline {baseline * 100:.1f} cm (scale from "
                    f"{how}), parallax {res.median_parallax_deg:.1f} deg")  # fmt: skip

@@ -13,13 +13,19 @@ Tracker process (`VisionService`, liveliness `alive/vision`):
   lossless: the mapper adds them up and culls the points the tracker keeps failing to find).
 - `ops/keyframe` (the paper's initialisation steps, or a keyframe on request) runs under the core's lock; the
   second initialisation step's reply waits (bounded) for the mapper's answer.
-- it starts the mapper as a child process and restarts it if it dies (the new mapper starts an empty map; the
-  tracker sees the reset and initialises again on request).
+- it starts the mapper as a child process and restarts it if it dies (with a checkpoint the new mapper resumes the
+  map, else it starts an empty one and the tracker tracks on its mirror until the next initialisation).
+- with `resume_file` (checkpoint.py) a restarted tracker starts from its predecessor's map checkpoint: the mirror,
+  the keyframe images and the reset counter, so it tracks from its first frame (no new initialisation) and fusion
+  keeps its map alignment; the mapper it starts gets the same file. A clean stop removes the file.
 
 Mapper process (`MapperService`, liveliness `alive/mapper`): `vision/keyframe` candidates in arrival order into
 `MapperCore`; `vision/stats` reports applied before each candidate (culled points go out as a "cull" snapshot); a
 snapshot on `vision/map` after every change; global bundle adjustment when idle, aborted between iterations as soon
-as a candidate waits.
+as a candidate waits. With `resume_file` it starts from the checkpoint's map and writes the checkpoint (its own
+writer thread, at most every `CHECKPOINT_PERIOD_S` while the map changes, at once after an initialisation or a
+reset). Whenever a tracker's liveliness token appears (a restarted tracker; the tracker that started it, at start)
+it publishes a snapshot of its map at once, so that tracker's mirror is current without waiting for a change.
 """
 
 from __future__ import annotations
@@ -32,6 +38,7 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Final
 
 import numpy as np
@@ -47,6 +54,7 @@ from schemas.ops import OpsReply, OpsRequest
 from schemas.point_stats import PointStats
 from schemas.video import VideoFrame
 from schemas.vision_pose import VisionPose
+from services.vision import checkpoint
 from services.vision.camera import FovCamera
 from services.vision.config import TrackerConfig
 from services.vision.core import TrackerCore
@@ -75,6 +83,7 @@ class VisionService:
         camera: Camera | None = None,
         mapper_argv: Sequence[str] | None = None,
         tracker_config: TrackerConfig | None = None,
+        resume_file: Path | None = None,
     ):
         from dronestab.bus import Bus
         from services.link.video_decode import H264Decoder
@@ -82,6 +91,8 @@ class VisionService:
         assert isinstance(bus, Bus)
         self.bus = bus
         self.core = TrackerCore(camera or FovCamera.ardrone2_front(), tracker_config)
+        self._resume_file = resume_file  # read by the tracker thread as it starts, while the decoder waits for an IDR
+        self._resumed_at: float | None = None  # [s] monotonic: a checkpoint was loaded, no good pose yet
         self.lock = threading.Lock()
         self.init_answer = threading.Condition(self.lock)
         self.stopped = threading.Event()
@@ -111,6 +122,19 @@ class VisionService:
             threading.Thread(target=self._decode_loop, name="vision-decoder", daemon=True),
             threading.Thread(target=self._track_loop, name="vision-tracker", daemon=True),
         ]
+
+    def _resume(self, path: Path, identity: checkpoint.Identity) -> None:
+        def make(kid: int, image: np.ndarray, T: np.ndarray, frame_number: int, t_ns: int) -> object:
+            return self.core.tracker.make_keyframe(kid, image, T, t_sample_ns=t_ns, frame_number=frame_number)
+
+        ckpt = checkpoint.read_checkpoint(path, identity, make)  # type: ignore[arg-type]
+        if ckpt is None:
+            return
+        self.core.resume(ckpt.map, now_ns())
+        self._resumed_at = time.monotonic() if self.core.state == "tracking" else None
+        log.info("resumed map %s from %s (%.1f s old): reset counter %d, version %d, %d keyframes, %d points",
+                 ckpt.map_uuid or "(none)", path, ckpt.age_s, ckpt.map.reset_counter, ckpt.map.version,
+                 len(self.core.map.keyframes), len(self.core.map.points))  # fmt: skip
 
     # --- callbacks (never block) ----------------------------------------------------------------------------------
     def _on_unit(self, unit: VideoFrame) -> None:
@@ -145,6 +169,10 @@ class VisionService:
                 self._mapper.wait(timeout=5.0)
             except subprocess.TimeoutExpired:
                 self._mapper.kill()
+                self._mapper.wait()
+        if self._resume_file is not None and not self.stopped.is_set():
+            checkpoint.remove(self._resume_file)  # a clean stop (the mapper gone first): nothing to resume
+            # (a tracker that died keeps it: its restarted successor resumes the map)
 
     def _start_mapper(self) -> None:
         if self._mapper_argv is None:
@@ -161,7 +189,8 @@ class VisionService:
             return
         now = time.monotonic()
         if self._mapper_restart_at is None:
-            log.error("mapper exited with %s: restarting it (the map starts over)", self._mapper.returncode)
+            how = "it resumes the map's checkpoint" if self._resume_file is not None else "the map starts over"
+            log.error("mapper exited with %s: restarting it (%s)", self._mapper.returncode, how)
             self._mapper_restart_at = now + MAPPER_RESTART_S
         elif now >= self._mapper_restart_at:
             self._mapper_restart_at = None
@@ -188,6 +217,9 @@ class VisionService:
         next_status = time.monotonic() + STATUS_PERIOD_S
         next_stats = time.monotonic() + self.core.tracker.config.stats_period_s
         try:
+            if self._resume_file is not None:  # before any snapshot of the new mapper is applied
+                with self.lock:
+                    self._resume(self._resume_file, checkpoint.Identity.of(self.bus.drone_id, self.core.camera))
             while not self._stop.is_set():
                 if time.monotonic() >= next_stats:
                     next_stats = time.monotonic() + self.core.tracker.config.stats_period_s
@@ -209,6 +241,10 @@ class VisionService:
                         image, t_ns, number = item
                         pose, candidate = self.core.on_frame(image, t_ns, number)
                         self._pose_pub.put(pose)
+                        if self._resumed_at is not None and pose.quality == "good":
+                            log.info("tracking the resumed map: first good pose %.2f s after loading it",
+                                     time.monotonic() - self._resumed_at)  # fmt: skip
+                            self._resumed_at = None
                         self.published += 1
                         if candidate is not None:
                             self._kf_pub.put(candidate)
@@ -263,17 +299,20 @@ class VisionService:
 
 def run_vision(bus: object, duration_s: float | None = None, stop: threading.Event | None = None,
                mapper_argv: Sequence[str] | None = None, camera: object | None = None,
-               tracker_config: TrackerConfig | None = None) -> int:  # fmt: skip
+               tracker_config: TrackerConfig | None = None, resume_file: Path | None = None) -> int:  # fmt: skip
     """Run the tracker (and its mapper child) until stopped; 0 on a clean stop."""
-    svc = VisionService(bus, camera=camera, mapper_argv=mapper_argv, tracker_config=tracker_config)  # type: ignore[arg-type]
+    svc = VisionService(bus, camera=camera, mapper_argv=mapper_argv, tracker_config=tracker_config,  # type: ignore[arg-type]
+                        resume_file=resume_file)  # fmt: skip
     return run_until_stopped(svc, duration_s, stop)
 
 
-def mapper_argv_for(connect: Sequence[str], drone_id: str) -> list[str]:
-    """The command line of `dronestab vision mapper` connected like this process."""
+def mapper_argv_for(connect: Sequence[str], drone_id: str, resume_file: Path | None = None) -> list[str]:
+    """The command line of `dronestab vision mapper` connected like this process (writing `resume_file`)."""
     argv = [sys.executable, "-m", "dronestab", "vision", "mapper", "--watch-parent", "--drone-id", drone_id]
     for ep in connect:
         argv += ["--connect", ep]
+    if resume_file is not None:
+        argv += ["--resume-file", str(resume_file)]
     return argv
 
 
@@ -289,8 +328,10 @@ class MapperService:
         watch_parent: bool = False,
         mapper_config: MapperConfig | None = None,
         init_config: InitConfig | None = None,
+        resume_file: Path | None = None,
     ):
         from dronestab.bus import Bus
+        from services.vision.init import build_keyframe
         from services.vision.mapper_core import MapperCore
 
         # Started by the tracker process: exit with it (a restarted tracker starts a mapper of its own).
@@ -309,6 +350,35 @@ class MapperService:
         self.published = 0
         self.skipped_trails = 0
         self._idle_done_version = -1
+        self._identity = checkpoint.Identity.of(bus.drone_id, self.core.camera)
+        self._writer: checkpoint.CheckpointWriter | None = None
+        self._checkpointed: tuple[int, int] | None = None  # (reset counter, version) of the last checkpoint
+        self._next_checkpoint = 0.0  # [s] monotonic
+        if resume_file is not None:
+            cam = self.core.camera
+
+            def make(kid: int, image: np.ndarray, T: np.ndarray, frame_number: int, t_ns: int) -> object:
+                return build_keyframe(kid, image, T, cam, frame_number=frame_number, t_sample_ns=t_ns)
+
+            ckpt = checkpoint.read_checkpoint(resume_file, self._identity, make)  # type: ignore[arg-type]
+            if ckpt is not None:
+                self.core.resume(ckpt)
+                self._checkpointed = (ckpt.map.reset_counter, ckpt.map.version)
+                log.info("resumed map %s from %s (%.1f s old): reset counter %d, version %d, %d keyframes, %d "
+                         "points", ckpt.map_uuid or "(none)", resume_file, ckpt.age_s, ckpt.map.reset_counter,
+                         ckpt.map.version, len(ckpt.map.keyframes), len(ckpt.map.points))  # fmt: skip
+            self._writer = checkpoint.CheckpointWriter(resume_file)
+        # A tracker's token appearing (the one that started this mapper, or a restarted one): send it the map.
+        self._republish = threading.Event()
+        self._tracker_watch = bus.session.liveliness().declare_subscriber(
+            topics.alive_key(bus.drone_id, SERVICE_NAME), self._on_tracker_token, history=True
+        )
+
+    def _on_tracker_token(self, sample: object) -> None:  # a Zenoh callback thread: never blocks
+        import zenoh
+
+        if isinstance(sample, zenoh.Sample) and sample.kind == zenoh.SampleKind.PUT:
+            self._republish.set()
 
     def _on_candidate(self, c: KeyframeCandidate) -> None:
         try:
@@ -336,11 +406,33 @@ class MapperService:
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(timeout=10.0)
+        self._tracker_watch.undeclare()
+        if self._writer is not None:
+            if not self._thread.is_alive():  # the map is no longer changing under us
+                self._checkpoint(force=True)
+            self._writer.close()
 
     def _publish(self, up: MapUpdate | None) -> None:
         if up is not None:
             self._pub.put(up)
             self.published += 1
+
+    def _checkpoint(self, force: bool = False) -> None:
+        """On the mapper thread (it owns the map): hand a changed map to the checkpoint writer, at once after a
+        reset or an initialisation (a new reset counter), else at most every CHECKPOINT_PERIOD_S."""
+        if self._writer is None:
+            return
+        m = self.core.map
+        key = (m.reset_counter, m.version)
+        if key == self._checkpointed:
+            return
+        now = time.monotonic()
+        new_map = self._checkpointed is None or key[0] != self._checkpointed[0]
+        if not (force or new_map or now >= self._next_checkpoint):
+            return
+        self._writer.submit(checkpoint.snapshot_map(m, self._identity, self.core.map_uuid, now_ns()))
+        self._checkpointed = key
+        self._next_checkpoint = now + checkpoint.CHECKPOINT_PERIOD_S
 
     def _run(self) -> None:
         next_status = time.monotonic() + STATUS_PERIOD_S
@@ -349,7 +441,11 @@ class MapperService:
                 if self._parent is not None and os.getppid() != self._parent:
                     log.warning("the tracker process that started this mapper is gone: stopping")
                     break
+                if self._republish.is_set():
+                    self._republish.clear()
+                    self._publish(self.core.snapshot(now_ns(), "a tracker appeared"))
                 self._apply_stats()
+                self._checkpoint()
                 try:
                     c = self._q.get(timeout=self.IDLE_AFTER_S)
                 except queue.Empty:
@@ -389,6 +485,7 @@ def run_mapper(
     camera: object | None = None,
     mapper_config: MapperConfig | None = None,
     init_config: InitConfig | None = None,
+    resume_file: Path | None = None,
 ) -> int:
     """Run the mapper until stopped (or, with `watch_parent`, until the process that started it is gone)."""
     svc = MapperService(
@@ -397,6 +494,7 @@ def run_mapper(
         watch_parent=watch_parent,
         mapper_config=mapper_config,
         init_config=init_config,
+        resume_file=resume_file,
     )
     rc = run_until_stopped(svc, duration_s, stop)
     return 0 if svc._parent is not None and os.getppid() != svc._parent else rc
