@@ -45,6 +45,17 @@ class TrackerConfig:
     # themselves (bare wall: matches on the radiator > 3 px wrong 1008 of 5548 without it, 46 of 3028 at 0.1; 0.2
     # drops the gymnasium's lines too).
     poor_min_template_isotropy: float = tunable(0.1, "-", 0.0, 1.0)
+    # [level-0 px] In a texture-poor view the fine stage's inliers found at poor_search_level or coarser are searched
+    # again at their source level (finer) within this radius of their projection in the fine pose (tracker.py
+    # `_refine_levels`); a match found there replaces the coarse one and the pose is solved again
+    # (`refine_iterations`). A far scene measured at level 2 only has 4 px of sigma per point (gymnasium, ~20 m
+    # deep). 0: off.
+    poor_refine_radius_px: float = tunable(2.0, "level-0 px", 0.0, 50.0)
+    refine_iterations: int = tunable(5, "iterations", 1, 50)  # Tukey IRLS after the refinement
+    # [grey level^2 per px^2] ... and only templates with at least this texture at the finer level (the smaller
+    # structure-tensor eigenvalue, as poor_min_template_texture): plaster's level-0 patches match noise (bare wall,
+    # ground-truth map: refined at 0 -> 3.6 mm RMS, at 5 -> 2.2 mm, unrefined 2.3 mm; gymnasium: 5 keeps the gain).
+    poor_refine_min_texture: float = tunable(5.0, "grey level^2 per px^2", 0.0, 1e4)
     # corners nearer the edge are dropped (the 8x8 patch + sub-pixel room)
     fast_border_px: int = tunable(6, "level px", 5, 32)
     # --- projection / visibility ------------------------------------------------------------------------------------

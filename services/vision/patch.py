@@ -609,6 +609,7 @@ def find_points_arrays(
         tp_d = tpos[pr_d]
         v = tp_d >= 0
         pr_d, qx_d, qy_d, tp_d = pr_d[v], qx_d[v], qy_d[v], tp_d[v]
+    if len(pr_d):  # (none left when every densely searched template was too weak)
         patches = np.concatenate([patches, _window_patches(prep, levels_here[pr_d], qx_d, qy_d)])
         pr, tp = np.concatenate([pr, pr_d]), np.concatenate([tp, tp_d])
         qx, qy = np.concatenate([qx, qx_d]), np.concatenate([qy, qy_d])

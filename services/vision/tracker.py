@@ -28,6 +28,11 @@ Per frame (`Tracker.track`):
    coarse update, `fine_radius_small_motion_px` when it was skipped for small motion, `fine_radius_no_coarse_px`
    when it failed), then the final Tukey update (`fine_iterations`, re-linearised at `pose_relinearise_at` as PTAM
    does) with per-point sigma 2^level px. Only sub-pixel-converged matches are used (PTAM).
+   In a texture-poor view the fine stage's level-2 inliers are then searched again at their own finer level in a
+   small radius around the fine pose's projection (`poor_refine_radius_px`; only well-textured templates,
+   `poor_refine_min_texture`), the found ones replace their level-2 match and the pose is solved again
+   (`refine_iterations`): the gymnasium's far (~20 m) pose against truth 15.0 -> 8.6 mm RMS (offline replay of
+   a flight's frames and map).
    Both stages search through one `patch.PointCache` per map version: the warps' pose-independent plane hits are
    computed once per map change, and each point's template is reused across stages and frames while its warp stays
    within `patch.TEMPLATE_REFRESH_LIMIT` (PTAM keeps templates the same way).
@@ -493,6 +498,67 @@ class Tracker:
             relinearise_at=self.config.pose_relinearise_at or None,
         )
 
+    def _refine_levels(
+        self,
+        arr: _MapArrays,
+        fidx: IntArray,
+        mf: MatchArrays,
+        sel: BoolArray,
+        pr: PoseResult,
+        prep: object,
+        timings: dict[str, float],
+    ) -> bool:
+        """Texture-poor view: the fine stage's inlier matches found at `poor_search_level` or coarser are searched
+        again at their own (finer) source level around their projection in the fine pose, within
+        `poor_refine_radius_px`, densely, with the template checks and a template texture of at least
+        `poor_refine_min_texture`; where one is found there (sub-pixel converged, distinct, within the coarse
+        match's own pixel), it replaces the coarse match in `mf` (its uv and level: a level-0 match weighs 16x a
+        level-2 one in the pose). A far scene (the gymnasium, ~20 m) searched at level 2 only measures
+        every point with 4 px of sigma, and its pose is that much noisier. True if any match was refined."""
+        cfg = self.config
+        if cfg.poor_refine_radius_px <= 0.0 or not self._low_texture_search() or cfg.poor_search_level <= 0:
+            return False
+        t0 = time.perf_counter()
+        rows = np.flatnonzero(sel)[pr.inliers]  # positions in fidx / mf
+        rows = rows[(mf.level[rows] >= cfg.poor_search_level) & (arr.source_level[fidx[rows]] < mf.level[rows])]
+        if len(rows) == 0:
+            return False
+        g = fidx[rows]
+        T_cw = pr.T_cam_world
+        uv_pred, valid = self.camera.project_valid(arr.p_world[g] @ T_cw[:3, :3].T + T_cw[:3, 3])
+        uv_pred = np.where(valid[:, None], uv_pred, np.nan)
+        mr = find_points_arrays(
+            arr.p_world[g],
+            arr.normal_world[g],
+            arr.source_level[g],
+            arr.source_uv[g],
+            arr.source_kf[g],
+            self.map.keyframes,
+            prep.pyramid,  # type: ignore[attr-defined]
+            prep.corners,  # type: ignore[attr-defined]
+            T_cw,
+            self.camera,
+            cfg.poor_refine_radius_px,
+            uv_pred,
+            self.config.max_patch_score,
+            allowed_levels=(0, cfg.poor_search_level - 1),
+            prepared=prep,  # type: ignore[arg-type]
+            subpix_iterations=cfg.subpix_iterations,
+            min_template_texture=max(cfg.poor_min_template_texture, cfg.poor_refine_min_texture),
+            min_template_isotropy=cfg.poor_min_template_isotropy,
+            dense_from_level=0,
+            dense_border_px=cfg.fast_border_px,
+        )
+        ok = mr.found & mr.subpixel & (mr.level >= 0)
+        # A refined match must stay within the coarse match's own precision (its level's pixel).
+        shift = np.linalg.norm(mr.uv - mf.uv[rows], axis=1)
+        ok &= shift <= np.ldexp(1.0, mf.level[rows])
+        hit = rows[ok]
+        mf.uv[hit] = mr.uv[ok]
+        mf.level[hit] = mr.level[ok]
+        timings["refine"] = timings.get("refine", 0.0) + (time.perf_counter() - t0) * 1e3
+        return bool(len(hit))
+
     def _track_from(
         self,
         prep: object,
@@ -566,6 +632,10 @@ class Tracker:
             pr = self._pose(arr, fidx, mf, sel, T_cw, cfg.fine_iterations)
             T_cw = pr.T_cam_world
         timings["fine_pose"] = timings.get("fine_pose", 0.0) + (time.perf_counter() - t_fs) * 1e3
+        timings.setdefault("refine", 0.0)
+        if pr is not None and self._refine_levels(arr, fidx, mf, sel, pr, prep, timings):
+            pr = self._pose(arr, fidx, mf, sel, T_cw, cfg.refine_iterations)
+            T_cw = pr.T_cam_world
 
         # --- quality, statistics, keyframe decision
         tb = time.perf_counter()
