@@ -269,6 +269,16 @@ def _build_graph(
     return graph
 
 
+def _schur_ordering(values: gtsam.Values) -> gtsam.Ordering:
+    """Every point key (the scale anchor's and _P0 + j), then every pose key (the X(i) symbols, far above)."""
+    keys = list(values.keys())
+    x0 = X(0)
+    order = gtsam.Ordering()
+    for k in [k for k in keys if k < x0] + [k for k in keys if k >= x0]:
+        order.push_back(k)
+    return order
+
+
 def _run_phase(
     graph: gtsam.NonlinearFactorGraph,
     values: gtsam.Values,
@@ -279,6 +289,13 @@ def _run_phase(
     params = gtsam.LevenbergMarquardtParams()
     params.setlambdaInitial(config.lambda_initial)
     params.setMaxIterations(max_iterations)
+    # Points first, then the poses: the Schur-complement order of bundle adjustment (every point is a leaf joined
+    # only to the poses that see it), given instead of COLAMD's, with sequential Cholesky. [measured] 5 keyframes x
+    # 1000 points, local BA, CPU time, medians of 11 interleaved pairs, three runs on the loaded machine: 100, 114,
+    # 141 ms against 119, 127, 166 ms with GTSAM's default (multifrontal Cholesky, COLAMD ordering); the same
+    # iterations and final error (0.580 px).
+    params.setLinearSolverType("SEQUENTIAL_CHOLESKY")
+    params.setOrdering(_schur_ordering(values))
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
     start = prev = opt.error()
     n = 0
