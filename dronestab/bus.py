@@ -395,6 +395,50 @@ class Bus:
             message=f"no service answered ops/{verb} for drone {self.drone_id!r} within {timeout:.1f} s",
         )
 
+    # --- data queries (schemas/topics.py QUERIES: a state asked for once, e.g. link/gop) ---------------------------
+    def serve_query(self, topic: str, msg_type: type[M], answer: Callable[[], list[M]]) -> None:
+        """Serve `topic` (a key of topics.QUERIES): every query gets one reply per message of `answer()`, in its
+        order. `answer` runs on a Zenoh thread, so it must be quick (a copy under a lock)."""
+        self._check_query(topic, msg_type)
+        key = self.key(topic)
+
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                for msg in answer():
+                    stamped = msgspec.structs.replace(msg, t_pub_ns=now_ns())
+                    query.reply(key, codec.encode(stamped))
+            except Exception:  # a bug must not take Zenoh's thread down; the asker sees a short answer
+                log.exception("answering %s failed", topic)
+            finally:
+                query.drop()
+
+        self._closables.append(self.session.declare_queryable(key, on_query))
+
+    def query(self, topic: str, msg_type: type[M], timeout_s: float) -> list[M]:
+        """Ask `topic` (a key of topics.QUERIES) once: the replies' messages in arrival order (one answering
+        session's replies arrive in its order), [] when nobody answered within `timeout_s`; undecodable replies are
+        counted and dropped."""
+        self._check_query(topic, msg_type)
+        out: list[M] = []
+        # No consolidation: the default keeps only the latest reply per key, and every reply carries the same key.
+        replies = self.session.get(self.key(topic), timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE)
+        for reply in replies:
+            if reply.ok is None:
+                continue
+            try:
+                out.append(codec.decode(reply.ok.payload.to_bytes(), msg_type))
+            except codec.SchemaError as exc:
+                self.stats.count_bad(topic, exc)
+        return out
+
+    @staticmethod
+    def _check_query(topic: str, msg_type: type[Message]) -> None:
+        expected = topics.QUERIES.get(topic)
+        if expected is None:
+            raise BusError(f"unknown query {topic!r}; known: {', '.join(topics.QUERIES)}")
+        if expected is not msg_type:
+            raise BusError(f"query {topic} answers {expected.__name__}, not {msg_type.__name__}")
+
     # --- liveliness ----------------------------------------------------------------------------------------
     def _liveliness_keys(self, keyexpr: str, timeout_s: float, enough: Callable[[set[str]], bool]) -> set[str]:
         """Keys of the liveliness tokens matching `keyexpr`, asked again (50 ms apart, until `timeout_s`) while the

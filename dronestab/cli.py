@@ -265,7 +265,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     if not args.fake_drone:
         if not args.oracle_vision:  # a killed vision's successor resumes the map's checkpoint (vision/checkpoint.py)
             vision_map = str(run_dir / "vision-map.npz")
-            specs.append(ServiceSpec("vision", dronestab_argv("vision", "--resume-file", vision_map)))
+            # ... and starts from a warm spare (imports done): about a second and a half less of a visual outage
+            specs.append(ServiceSpec("vision", dronestab_argv("vision", "--resume-file", vision_map), standby=True))
         # A killed fusion's successor resumes from its estimate (services/fusion/resume.py).
         fusion_resume = str(run_dir / "fusion-resume.json")
         specs.append(ServiceSpec("fusion", dronestab_argv("fusion", "--resume-file", fusion_resume)))
@@ -426,10 +427,24 @@ def cmd_vision(args: argparse.Namespace) -> int:
     if mapper is not None and args.zenoh_config is not None:
         mapper += ["--zenoh-config", str(args.zenoh_config)]
     tracker = _deployment(args).tracker
+    if args.standby and not _standby_until_go():
+        return 0
     stop = _stop_event()
     with Bus.open(opts, args.drone_id, SERVICE_NAME) as bus:  # type: ignore[arg-type]
         return run_vision(bus, duration_s=args.duration, stop=stop, mapper_argv=mapper, camera=camera,
                           tracker_config=tracker, resume_file=args.resume_file)  # fmt: skip
+
+
+def _standby_until_go() -> bool:
+    """`--standby`: the supervisor's warm spare (services/supervisor/supervisor.py ServiceSpec.standby) has done its
+    imports and waits on stdin, off the bus, until the running service exits: True on "go", False at EOF (stop)."""
+    import services.link.video_decode  # noqa: F401  (PyAV: the decoder the service builds first)
+    from services.vision import service
+
+    if sys.stdin.readline().strip() != "go":
+        return False
+    service.took_over()
+    return True
 
 
 def _vision_camera(args: argparse.Namespace) -> object:
@@ -796,6 +811,8 @@ def build_parser() -> argparse.ArgumentParser:
     vis.add_argument("--no-mapper", action="store_true", help="do not start the mapper process (run it yourself)")
     vis.add_argument("--resume-file", type=Path, metavar="FILE.npz",
                      help="the map's checkpoint (the mapper writes it); a restarted vision resumes it")  # fmt: skip
+    vis.add_argument("--standby", action="store_true",
+                     help="a warm spare (up keeps one): import, wait for 'go' on stdin, then join the bus")  # fmt: skip
     for vp in (vis,):
         vp.add_argument("--camera", type=Path, metavar="FILE.yaml", help="calibration (`vision calibrate`)")
         vp.add_argument("--camera-model", choices=("fov", "radtan"), default="fov", help="which model of --camera")

@@ -9,9 +9,9 @@ to `dronestab/*/` (every drone id).
 | role (CN)  | may publish (put)                           | serves ops/<verb>        | may ask ops | alive/<name>   |
 |------------|---------------------------------------------|--------------------------|-------------|----------------|
 | link       | link/navdata, link/video, link/status       | takeoff land emergency   | –           | link           |
-|            |                                             | trim calibrate_magneto   |             |                |
+|            | (answers the query link/gop)                | trim calibrate_magneto   |             |                |
 | vision     | vision/pose, vision/keyframe, vision/map    | keyframe                 | –           | vision, mapper |
-|            | vision/stats                                |                          |             |                |
+|            | vision/stats (asks the query link/gop)      |                          |             |                |
 | fusion     | fusion/state                                | –                        | –           | fusion         |
 | control    | control/command, control/status             | hold goto init           | keyframe    | control        |
 | sim        | sim/truth, vision/pose (`--oracle-vision`)  | push camera fault        | –           | sim            |
@@ -70,6 +70,8 @@ class Grant:
     serve: tuple[str, ...] = ()
     ask: tuple[str, ...] = ()  # ops verbs, or ("*",) for all of them
     alive: tuple[str, ...] = ()  # liveliness token names (key chunks; `$*` is a wildcard inside a chunk)
+    answer: tuple[str, ...] = ()  # data queries it serves (keys of topics.QUERIES)
+    query: tuple[str, ...] = ()  # data queries it may ask
 
 
 # The table of the module docstring. Topics and verbs are checked against schemas/topics.py by `validate_grants`.
@@ -78,11 +80,13 @@ GRANTS: Final[dict[str, Grant]] = {
         publish=(topics.LINK_NAVDATA, topics.LINK_VIDEO, topics.LINK_STATUS),
         serve=("takeoff", "land", "emergency", "trim", "calibrate_magneto"),
         alive=("link",),
+        answer=(topics.LINK_GOP,),
     ),
     VISION: Grant(
         publish=(topics.VISION_POSE, topics.VISION_KEYFRAME, topics.VISION_MAP, topics.VISION_STATS),
         serve=("keyframe",),
         alive=("vision", "mapper"),
+        query=(topics.LINK_GOP,),
     ),
     FUSION: Grant(publish=(topics.FUSION_STATE,), alive=("fusion",)),
     CONTROL: Grant(
@@ -131,6 +135,9 @@ def validate_grants(grants: dict[str, Grant]) -> None:
         for t in g.publish:
             if t not in topics.TOPICS:
                 raise SecurityError(f"role {role}: {t!r} is not a topic of schemas/topics.py")
+        for q in (*g.answer, *g.query):
+            if q not in topics.QUERIES:
+                raise SecurityError(f"role {role}: {q!r} is not a query of schemas/topics.py")
         for v in (*g.serve, *(a for a in g.ask if a != ALL_VERBS)):
             if v not in topics.OPS_VERBS:
                 raise SecurityError(f"role {role}: {v!r} is not an ops verb")
@@ -162,6 +169,7 @@ def access_control(grants: dict[str, Grant] | None = None) -> dict[str, Any]:
         _rule("deliver", ["put", "delete"], everything, ["egress"]),
         # Queries reach the servers and replies the askers only after their ingress rule let them in.
         _rule("ops-route", ["declare_queryable", "query", "reply"], ops_all, ["egress"]),
+        _rule("query-route", ["declare_queryable", "query", "reply"], _keys(tuple(topics.QUERIES)), ["egress"]),
         _rule("alive-watch", ["declare_liveliness_subscriber", "liveliness_query"], alive_all, ["ingress", "egress"]),
         _rule("alive-route", ["liveliness_token", "reply"], alive_all, ["egress"]),
     ]
@@ -181,6 +189,12 @@ def access_control(grants: dict[str, Grant] | None = None) -> dict[str, Any]:
             keys = ops_all if ALL_VERBS in g.ask else _keys(tuple(f"ops/{v}" for v in g.ask))
             rules.append(_rule(f"{role}-ask", ["query"], keys, ["ingress"]))
             mine.append(f"{role}-ask")
+        if g.answer:
+            rules.append(_rule(f"{role}-answer", ["declare_queryable", "reply"], _keys(g.answer), ["ingress"]))
+            mine.append(f"{role}-answer")
+        if g.query:
+            rules.append(_rule(f"{role}-query", ["query"], _keys(g.query), ["ingress"]))
+            mine.append(f"{role}-query")
         if g.alive:
             names = tuple(f"alive/{a}" for a in g.alive) + tuple(f"alive/{a}/*/*/*" for a in g.alive)  # + start
             rules.append(_rule(f"{role}-alive", ["liveliness_token"], _keys(names), ["ingress"]))

@@ -38,6 +38,7 @@ FUSION_STATE: Final = "fusion/state"
 CONTROL_COMMAND: Final = "control/command"
 CONTROL_STATUS: Final = "control/status"
 SIM_TRUTH: Final = "sim/truth"
+LINK_GOP: Final = "link/gop"
 
 TOPICS: Final[dict[str, type[Message]]] = {
     LINK_NAVDATA: Navdata,
@@ -52,6 +53,10 @@ TOPICS: Final[dict[str, type[Message]]] = {
     CONTROL_STATUS: ControlStatus,
     SIM_TRUTH: SimTruth,
 }
+
+# Data queries (`Bus.serve_query` / `Bus.query`): a state a late joiner asks for once, answered with one message per
+# reply, in order. `link/gop`: the video's access units since the last IDR (services/link/gop.py).
+QUERIES: Final[dict[str, type[Message]]] = {LINK_GOP: VideoFrame}
 
 OPS_VERBS: Final[tuple[OpsVerb, ...]] = get_args(OpsVerb)  # the verbs of `ops/<verb>`, in order
 

@@ -336,7 +336,7 @@ class _Supervised:
 
     def __init__(self, services: list[tuple[str, list[str]]], endpoint: str, run_dir: Path, log: Path) -> None:
         self._out = log.open("a")
-        specs = [ServiceSpec(name, dronestab_argv(*args)) for name, args in services]
+        specs = [ServiceSpec(name, dronestab_argv(*args), standby=name == "vision") for name, args in services]  # as up
         self.sup = Supervisor(specs, router_listen=(endpoint,), connect=(endpoint,), drone_id="ardrone",
                               run_dir=run_dir, out=self._out)  # fmt: skip
         self._thread = threading.Thread(target=self.sup.run, name="faults-supervisor", daemon=True)
@@ -391,6 +391,10 @@ class _Supervised:
         except OSError as exc:
             return f"{action} {service} (pid {pid}): {exc}"
         self.signalled_ns[action] = time.time_ns()
+        t = self.signalled_ns[action]  # in the services' log format, to line their timestamps up with the signal
+        self._out.write(f"{time.strftime('%Y-%m-%d %H:%M:%S', time.localtime(t / 1e9))},{t // 1_000_000 % 1000:03d} "
+                        f"eval: {action} {service} (pid {pid})\n")  # fmt: skip
+        self._out.flush()
         if action == "stop":
             self._stopped[service] = pid
         return ""

@@ -12,7 +12,8 @@ Threads (all daemon, all stopped by `stop()`):
   a fraction of a millisecond instead of waiting up to a sender period) and otherwise every 1/send_rate_hz (REF,
   keep-alive, hover when the command is stale, the config handshake), 1.5 periods after the last command;
 - video: TCP 5555 client with reconnect; PaVE records → `link/video` (one access unit per message,
-  `handle_video_bytes`);
+  `handle_video_bytes`), and into the GOP buffer (services/link/gop.py) that answers `link/gop` queries: a decoder
+  joining mid-stream (a restarted vision) starts from the current GOP instead of waiting for the next IDR;
 - status: publishes `link/status` every status_period_s.
 `start(io_threads=False)` starts only the status thread: a caller that steps time itself (the mock link in
 lock-step) then calls `handle_navdata`, `send_tick` and `handle_video_bytes`.
@@ -40,6 +41,7 @@ from services.link import navdata as nd
 from services.link.config import LinkConfig
 from services.link.convert import pave_to_message
 from services.link.core import NAVDATA_TRIGGER, DroneSnapshot, LinkCore
+from services.link.gop import GopBuffer
 from services.link.pave import PaveStreamParser
 
 log = logging.getLogger(__name__)
@@ -178,8 +180,10 @@ class LinkService:
         self._video_lock = threading.Lock()
         self._video = {"records": 0, "garbage": 0, "reconnects": 0, "connected": False}
         self._video_parser = PaveStreamParser()
+        self.gop = GopBuffer()
         self.transport: DroneTransport = transport if transport is not None else UdpTcpTransport(cfg)
         bus.subscribe("control/command", ControlCommand, self._on_command)
+        bus.serve_query("link/gop", VideoFrame, self.gop.units)
         for verb, handler in (
             ("takeoff", self._op_takeoff),
             ("land", self._op_land),
@@ -261,7 +265,9 @@ class LinkService:
                 continue
             t = self.core.clock.drone_ms_to_bus_ns(record.header.timestamp_ms)
             t_sample = (t if t is not None and t <= receipt_ns else receipt_ns) - latency_ns
-            self._pub_video.put(pave_to_message(record, max(t_sample, 0)))
+            unit = pave_to_message(record, max(t_sample, 0))
+            self._pub_video.put(unit)
+            self.gop.add(unit)
             with self._video_lock:
                 self._video["records"] += 1
         with self._video_lock:
@@ -271,6 +277,7 @@ class LinkService:
         """For link/status; a new connection starts the PaVE parser afresh."""
         if connected:
             self._video_parser.reset()
+            self.gop.clear()
         with self._video_lock:
             self._video["connected"] = connected
 

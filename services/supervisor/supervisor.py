@@ -10,15 +10,21 @@ before stopping. With `secure_dir` (`dronestab up --secure DIR`) the router runs
 (TLS, mTLS, access control: dronestab/security.py) and every `dronestab` child gets `--secure DIR`, so it joins with
 its subcommand's role (link → `link`, view → `viewer`, mission → `operator`, ...); the supervisor is `supervisor`.
 
-Policy: a service that exits is restarted with bounded exponential backoff (0.5 s doubling to 8 s); one that
-exits more than `max_restarts` times within `restart_window_s` is reported and left down while the rest keep
-running. SIGINT/SIGTERM or the end of `--duration`: if the drone is flying, land it first (wait for LANDED, bounded),
-then stop services in reverse start order (SIGTERM, then SIGKILL after a grace period). Exit status 1 if any
-service failed for good or exited non-zero at stop.
+Policy: a service that exits is restarted with bounded exponential backoff (0.5 s doubling to 8 s), except that
+one which had run for STABLE_RUN_S is restarted at once (a crash in flight, not a crash loop: every 0.1 s of it is
+an outage, e.g. a killed vision's); one that exits more than `max_restarts` times within `restart_window_s` is
+reported and left down while the rest keep running. A `standby` service (vision, under `up`) has a warm spare: a
+second process of the same command line with `--standby`, started SPARE_AFTER_S after the service is alive, that
+has done its imports (about 1.5 s of a restart on a loaded machine) and waits off the bus for "go" on its stdin; a
+restart hands over to it (a new spare follows), the stop closes its stdin. SIGINT/SIGTERM or the end of
+`--duration`: if the drone is flying, land it first (wait for LANDED, bounded), then stop services in reverse
+start order (SIGTERM, then SIGKILL after a grace period). Exit status 1 if any service failed for good or exited
+non-zero at stop.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import queue
@@ -37,6 +43,9 @@ log = logging.getLogger(__name__)
 
 BACKOFF_START_S = 0.5  # [s] first restart delay
 BACKOFF_MAX_S = 8.0  # [s] longest restart delay
+STABLE_RUN_S = 10.0  # [s] a process that ran this long before it exited is restarted without a delay
+# A spare's imports take ~0.5 s of CPU: right at a takeover they slowed the recovering stack (hovers on stale fusion).
+SPARE_AFTER_S = 10.0  # [s] a standby service's warm spare starts this long after the service is alive
 STOP_GRACE_S = 5.0  # [s] SIGTERM → SIGKILL
 LAND_TIMEOUT_S = 15.0  # [s] how long to wait for LANDED before stopping anyway
 
@@ -49,6 +58,7 @@ class ServiceSpec:
     argv: tuple[str, ...]
     restart: bool = True
     ends_run: bool = False  # when it exits (a scripted mission), the run ends: land, stop the rest
+    standby: bool = False  # keep a warm spare (argv + --standby): imported, off the bus, it takes over at an exit
 
 
 @dataclass
@@ -62,6 +72,8 @@ class _Child:
     failed: bool = False
     stopping: bool = False
     started_at: float | None = None  # monotonic time of the current process's start
+    spare: subprocess.Popen[bytes] | None = None  # spec.standby: the warm spare waiting on its stdin
+    spare_due: float | None = None  # monotonic time to start the next spare
 
 
 def _proc_stat(pid: int) -> list[str] | None:
@@ -157,16 +169,54 @@ class Supervisor:
                 argv += ["--secure", str(self.secure_dir)]
         return argv
 
+    def _popen(self, argv: list[str], stdin: int | None = None) -> subprocess.Popen[bytes]:
+        env = {**os.environ, "RUST_LOG": os.environ.get("RUST_LOG", "error"), "PYTHONUNBUFFERED": "1"}
+        return subprocess.Popen(argv, stdin=stdin, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env,
+                                start_new_session=True)  # fmt: skip
+
+    def _start_spare(self, child: _Child) -> None:
+        """A warm spare of a `standby` service: the same command line with --standby (it imports, then waits for
+        "go" on its stdin, off the bus). Started once the running one is alive, so the two never start at once."""
+        if not child.spec.standby or child.stopping or (child.spare is not None and child.spare.poll() is None):
+            return
+        child.spare = self._popen([*self._argv(child.spec), "--standby"], stdin=subprocess.PIPE)
+        threading.Thread(target=self._pump_output, args=(child.spec.name, child.spare.stdout), daemon=True).start()
+        self.say("supervisor", f"{child.spec.name}: warm spare started, pid {child.spare.pid}")
+
+    def _take_spare(self, child: _Child) -> subprocess.Popen[bytes] | None:
+        """The spare told to go (it becomes the service), or None: no spare, or it died waiting."""
+        spare, child.spare = child.spare, None
+        if spare is None or spare.poll() is not None or spare.stdin is None:
+            return None
+        try:
+            spare.stdin.write(b"go\n")
+            spare.stdin.close()
+        except OSError:
+            return None
+        return spare
+
+    def _stop_spare(self, child: _Child) -> None:
+        spare, child.spare = child.spare, None
+        if spare is None:
+            return
+        if spare.stdin is not None:
+            with contextlib.suppress(OSError):
+                spare.stdin.close()  # EOF: the spare exits 0 without joining the bus
+        try:
+            spare.wait(timeout=STOP_GRACE_S)
+        except subprocess.TimeoutExpired:
+            spare.kill()
+            spare.wait()
+
     def _start(self, child: _Child) -> None:
         spec = child.spec
-        env = {**os.environ, "RUST_LOG": os.environ.get("RUST_LOG", "error"), "PYTHONUNBUFFERED": "1"}
-        child.proc = subprocess.Popen(
-            self._argv(spec), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, start_new_session=True
-        )
+        spare = self._take_spare(child)
+        child.proc = spare if spare is not None else self._popen(self._argv(spec))
         child.starts += 1
         child.started_at = time.monotonic()
         proc = child.proc
-        threading.Thread(target=self._pump_output, args=(spec.name, proc.stdout), daemon=True).start()
+        if spare is None:
+            threading.Thread(target=self._pump_output, args=(spec.name, proc.stdout), daemon=True).start()
 
         def wait_exit() -> None:
             rc = proc.wait()
@@ -174,6 +224,7 @@ class Supervisor:
 
         threading.Thread(target=wait_exit, daemon=True).start()
         what = "started" if child.starts == 1 else f"restarted (start #{child.starts})"
+        what += " from its warm spare" if spare is not None else ""
         self.say("supervisor", f"{spec.name} {what}, pid {proc.pid}")
 
     def _on_exit(self, child: _Child, proc: subprocess.Popen[bytes], rc: int) -> None:
@@ -197,9 +248,12 @@ class Supervisor:
             self.say("supervisor", f"{child.spec.name} exited with {rc} {len(child.exits)} times within "
                                    f"{self.restart_window_s:.0f} s: left down, the rest keep running")  # fmt: skip
             return
-        child.next_start = now + child.backoff_s
-        self.say("supervisor", f"{child.spec.name} exited with {rc}; restarting in {child.backoff_s:.1f} s")
-        child.backoff_s = min(child.backoff_s * 2, BACKOFF_MAX_S)
+        ran_s = now - child.started_at if child.started_at is not None else 0.0
+        delay_s = 0.0 if ran_s >= STABLE_RUN_S else child.backoff_s
+        child.next_start = now + delay_s
+        self.say("supervisor", f"{child.spec.name} exited with {rc}; restarting in {delay_s:.1f} s")
+        if delay_s > 0.0:
+            child.backoff_s = min(child.backoff_s * 2, BACKOFF_MAX_S)
         child.proc = None
 
     # --- run -------------------------------------------------------------------------------------------------
@@ -255,6 +309,8 @@ class Supervisor:
         if alive:
             child.backoff_s = BACKOFF_START_S  # it came up: the next crash starts the backoff again
             self.say("supervisor", f"{name} is alive on the bus")
+            if child.spec.standby:
+                child.spare_due = time.monotonic() + SPARE_AFTER_S
         elif running and child.spec.restart:
             self.say("supervisor", f"{name} lost its liveliness token while its process runs: hung or cut off?")
 
@@ -268,6 +324,9 @@ class Supervisor:
                 if child.proc is None and not child.failed and child.next_start and now >= child.next_start:
                     child.next_start = 0.0
                     self._start(child)
+                if child.spare_due is not None and now >= child.spare_due and child.proc is not None:
+                    child.spare_due = None
+                    self._start_spare(child)
             try:
                 kind, payload = self.events.get(timeout=0.1)
             except queue.Empty:
@@ -316,6 +375,7 @@ class Supervisor:
             (self.run_dir / "cpu.json").write_text(json.dumps(cpu, indent=2) + "\n")
         for child in reversed(self.children):
             child.stopping = True
+            self._stop_spare(child)
             proc = child.proc
             if proc is None:
                 rc |= int(child.failed)

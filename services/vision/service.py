@@ -7,6 +7,9 @@ Tracker process (`VisionService`, liveliness `alive/vision`):
   decoded — a P frame needs its predecessors — but only the newest decoded picture is kept for the tracker, so a
   slow frame makes the tracker skip frames, never fall behind); `link/navdata`, `fusion/state` are latest-value;
   `vision/map` snapshots are queued for the worker.
+- the decoder thread starts with the link's current GOP (the `link/gop` query, services/link/gop.py): the units
+  since the last IDR, decoded before the live ones (those the GOP held are skipped), so a service started mid-GOP
+  has its first picture at once instead of waiting up to a GOP (1 s) for the next IDR.
 - the worker (`vision-tracker`) owns `TrackerCore`: applies map snapshots, tracks the newest frame, publishes
   `vision/pose` for every frame it tracks and `vision/keyframe` candidates, and every
   `TrackerConfig.stats_period_s` the per-point found/attempted counts since the last report (`vision/stats`,
@@ -18,6 +21,9 @@ Tracker process (`VisionService`, liveliness `alive/vision`):
 - with `resume_file` (checkpoint.py) a restarted tracker starts from its predecessor's map checkpoint: the mirror,
   the keyframe images and the reset counter, so it tracks from its first frame (no new initialisation) and fusion
   keeps its map alignment; the mapper it starts gets the same file. A clean stop removes the file.
+- one log line once the first good pose is out: the start's timeline in seconds since the process started (a warm
+  spare: since it was told to go) — bus session up, checkpoint loaded, GOP decoded, first picture, first non-lost
+  pose, first good pose.
 
 Mapper process (`MapperService`, liveliness `alive/mapper`): `vision/keyframe` candidates in arrival order into
 `MapperCore`; `vision/stats` reports applied before each candidate (culled points go out as a "cull" snapshot); a
@@ -42,6 +48,7 @@ from pathlib import Path
 from typing import Final
 
 import numpy as np
+import numpy.ma  # (np.unique imports it lazily: ~65 ms of the first tracked frame after a restart)
 
 from dronestab.runner import run_until_stopped
 from schemas import topics
@@ -54,6 +61,7 @@ from schemas.ops import OpsReply, OpsRequest
 from schemas.point_stats import PointStats
 from schemas.video import VideoFrame
 from schemas.vision_pose import VisionPose
+from services.link.gop import LiveJoin, starts_gop
 from services.vision import checkpoint
 from services.vision.camera import FovCamera
 from services.vision.config import TrackerConfig
@@ -71,6 +79,30 @@ INIT_REPLY_TIMEOUT_S: Final = 20.0  # [s] longest wait for the mapper's initiali
 MAPPER_RESTART_S: Final = 0.5  # [s] delay before restarting a dead mapper (the supervisor's first backoff)
 HISTORY_FIFO_LEN: Final = 2000  # [messages] navdata/fusion states between two tracker loops (200 Hz: ~10 s)
 STATS_QUEUE_MAX: Final = 120  # vision/stats reports waiting for the mapper (2 min at 1 Hz, behind a long solve)
+GOP_QUERY_TIMEOUT_S: Final = 1.0  # [s] longest wait for the link's answer to link/gop (no link: at once)
+
+
+_go_monotonic: float | None = None  # [s] a warm spare's takeover (`vision --standby`): its timeline starts there
+
+
+def took_over() -> None:
+    """A warm spare was told to go: its start timeline counts from now, not from its (earlier) process start."""
+    global _go_monotonic
+    _go_monotonic = time.monotonic()
+
+
+def process_age_s() -> float:
+    """[s] since this process started (Linux /proc/self/stat; NaN where that is not readable), or since a warm
+    spare's takeover (`took_over`)."""
+    if _go_monotonic is not None:
+        return time.monotonic() - _go_monotonic
+    try:
+        with open("/proc/self/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        start_ticks = int(fields[19])  # field 22, starttime [clock ticks since boot]
+        return time.clock_gettime(time.CLOCK_BOOTTIME) - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return float("nan")
 
 
 class VisionService:
@@ -90,8 +122,13 @@ class VisionService:
 
         assert isinstance(bus, Bus)
         self.bus = bus
+        age = process_age_s()
+        # the start's timeline [s since the process started], logged with the first good pose
+        self._timeline: dict[str, float] = {"bus": age - (now_ns() - bus.started_ns) * 1e-9}
+        self._timeline_logged = False
+        self._join = LiveJoin()
         self.core = TrackerCore(camera or FovCamera.ardrone2_front(), tracker_config)
-        self._resume_file = resume_file  # read by the tracker thread as it starts, while the decoder waits for an IDR
+        self._resume_file = resume_file  # read by the tracker thread as it starts, while the decoder joins the video
         self._resumed_at: float | None = None  # [s] monotonic: a checkpoint was loaded, no good pose yet
         self.lock = threading.Lock()
         self.init_answer = threading.Condition(self.lock)
@@ -196,19 +233,57 @@ class VisionService:
             self._mapper_restart_at = None
             self._start_mapper()
 
+    def _mark(self, event: str) -> None:
+        self._timeline.setdefault(event, process_age_s())
+
+    def _join_stream(self) -> None:
+        """Before the live units: the link's current GOP (`link/gop`), every unit decoded, the newest picture kept
+        for the tracker; the live units it already held are skipped (`LiveJoin`). Nothing to join (no link, no
+        IDR yet, an overflowed GOP, a non-front camera): the live stream's next IDR starts the decoder, as before."""
+        t0 = time.monotonic()
+        try:
+            units = self.bus.query(topics.LINK_GOP, VideoFrame, GOP_QUERY_TIMEOUT_S)
+        except Exception as exc:  # the bus going away as the service starts: the live stream's IDR, as before
+            log.warning("asking the link for its GOP failed (%s): waiting for the next IDR", exc)
+            return
+        query_s = time.monotonic() - t0
+        units.sort(key=lambda u: u.frame_number)  # stream order (a no-op unless replies came out of order)
+        if not units or units[0].camera != "front" or not starts_gop(units[0]):
+            log.info("no GOP to join from the link (%d units in %.3f s): waiting for the next IDR", len(units), query_s)
+            return
+        self._join.given(units)
+        frames = 0
+        for unit in units:
+            decoded = self._decoder.decode(unit.data, unit.frame_type)
+            frames += len(decoded)
+            if decoded and unit is units[-1]:
+                self._offer(decoded[-1].image, unit)
+        self._mark("gop")
+        log.info("joined the video mid-GOP: %d units (frames %d-%d) asked in %.3f s, %d decoded in %.3f s",
+                 len(units), units[0].frame_number, units[-1].frame_number, query_s, frames,
+                 time.monotonic() - t0 - query_s)  # fmt: skip
+
+    def _offer(self, image: np.ndarray, unit: VideoFrame) -> None:
+        """The newest decoded picture for the tracker (replacing one it has not taken: a skipped frame)."""
+        self._mark("frame")
+        with self._newest_cv:
+            if self._newest is not None:
+                self.skipped_frames += 1
+            self._newest = (image, unit.t_sample_ns, unit.frame_number)
+            self._newest_cv.notify()
+
     def _decode_loop(self) -> None:
         try:
+            self._join_stream()
             while not self._stop.is_set():
                 try:
                     unit = self._units.get(timeout=0.2)
                 except queue.Empty:
                     continue
+                if not self._join.keep(unit):
+                    continue
                 for frame in self._decoder.decode(unit.data, unit.frame_type):
-                    with self._newest_cv:
-                        if self._newest is not None:
-                            self.skipped_frames += 1
-                        self._newest = (frame.image, unit.t_sample_ns, unit.frame_number)
-                        self._newest_cv.notify()
+                    self._offer(frame.image, unit)
         except Exception:
             log.exception("vision decoder died")
             self.stopped.set()
@@ -220,6 +295,7 @@ class VisionService:
             if self._resume_file is not None:  # before any snapshot of the new mapper is applied
                 with self.lock:
                     self._resume(self._resume_file, checkpoint.Identity.of(self.bus.drone_id, self.core.camera))
+                self._mark("checkpoint")
             while not self._stop.is_set():
                 if time.monotonic() >= next_stats:
                     next_stats = time.monotonic() + self.core.tracker.config.stats_period_s
@@ -241,6 +317,11 @@ class VisionService:
                         image, t_ns, number = item
                         pose, candidate = self.core.on_frame(image, t_ns, number)
                         self._pose_pub.put(pose)
+                        if pose.quality != "lost":
+                            self._mark("tracked")
+                        if pose.quality == "good":
+                            self._mark("good_pose")
+                            self._log_timeline()
                         if self._resumed_at is not None and pose.quality == "good":
                             log.info("tracking the resumed map: first good pose %.2f s after loading it",
                                      time.monotonic() - self._resumed_at)  # fmt: skip
@@ -263,6 +344,14 @@ class VisionService:
         except Exception:
             log.exception("vision tracker died")
             self.stopped.set()
+
+    def _log_timeline(self) -> None:
+        if self._timeline_logged:
+            return
+        self._timeline_logged = True
+        names = ("bus", "checkpoint", "gop", "frame", "tracked", "good_pose")
+        log.info("start timeline [s since the process started]: %s",
+                 ", ".join(f"{n} {self._timeline[n]:.3f}" for n in names if n in self._timeline))  # fmt: skip
 
     def _apply_maps(self) -> None:
         """Under the lock: apply every queued snapshot; wake an ops/keyframe reply waiting for the init answer."""

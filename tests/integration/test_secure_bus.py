@@ -160,6 +160,20 @@ def test_ops_only_for_operators_and_only_served_by_their_owner(join) -> None:
     assert not reply.ok and "impostor" not in reply.message, reply
 
 
+def test_link_gop_answered_by_the_link_to_vision_only(join) -> None:
+    from schemas import VideoFrame
+
+    unit = VideoFrame(frame_number=7, frame_type=1, data=b"\x00\x00\x00\x01\x65")
+    control, link, vision, viewer = join("control"), join("link"), join("vision"), join("viewer")
+    # An impostor queryable (declared first, by a role that may not answer link/gop) is never asked.
+    control.serve_query(topics.LINK_GOP, VideoFrame, lambda: [msgspec.structs.replace(unit, frame_number=99)])
+    link.serve_query(topics.LINK_GOP, VideoFrame, lambda: [unit])
+    wait_until(lambda: [u.frame_number for u in vision.query(topics.LINK_GOP, VideoFrame, 1.0)] == [7],
+               POSITIVE_TIMEOUT_S, "vision's link/gop query answered by the link alone")  # fmt: skip
+    assert [u.frame_number for u in vision.query(topics.LINK_GOP, VideoFrame, 1.0)] == [7]
+    assert viewer.query(topics.LINK_GOP, VideoFrame, 1.0) == [], "a viewer's link/gop query was answered"
+
+
 def test_liveliness_tokens_only_under_ones_own_name(join) -> None:
     supervisor = join("supervisor")
     viewer = join("viewer")
