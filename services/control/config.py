@@ -330,13 +330,15 @@ class ControlConfig:
     """[u] 0–1. The feed-forward's length (the x/y pair as a vector) never exceeds this (4.8° of tilt at 12° per u,
     0.82 m/s²: a 1 m/s wind's drag is ~0.6 m/s², which the former 0.25 (0.51 m/s²) cut short; a push by hand is not
     a disturbance to lean into). [estimate]"""
-    disturbance_ff_max_sigma_m_s2: float = tunable(0.1, "m/s²", 0.001, 5.0)
+    disturbance_ff_max_sigma_m_s2: float = tunable(0.25, "m/s²", 0.001, 5.0)
     """[m/s²] 0.001–5. Feed-forward only while both disturbance standard deviations (FusionState.disturbance_var_x/y)
     are below this: the estimate must have learnt something — the wind's prior (FusionConfig.wind_sigma_m_s 1 m/s)
-    alone is 0.58 m/s² of drag σ. Holding, the σ of d + c_drag·w is ~0.063 m/s² (indoors and in house-frontage);
-    what is within it is shrunk away (`disturbance_ff_shrink_sigmas`). [measured] 2026-12, in-process hold (oracle,
-    seeds 0-4, shrink 1, max 0.4 u): house-frontage error after 0.076 -> 0.060 m (rms 0.092 -> 0.079), college-room
-    0.022 -> 0.020 (rms 0.044 both); the former gate 0.038 kept it off in both."""
+    alone is 0.58 m/s² of drag σ. Holding, the σ of d + c_drag·w is ~0.10 m/s² (FusionConfig
+    wind_process_noise_m_s_sqrt_s 0.3; ~0.063 at 0.1); what is within it is shrunk away
+    (`disturbance_ff_shrink_sigmas`), so the gate only has to sit well between the two: at the former 0.1 a holding
+    σ of 0.101 switched the feed-forward off for good and left the wind's drag to the PD (9 cm downwind). [measured]
+    2026-12, in-process hold (oracle, seeds 0-4, shrink 1, max 0.4 u): house-frontage error after 0.076 -> 0.060 m
+    (gate 0.1, wind walk 0.1) -> 0.034 (gate 0.25, wind walk 0.3)."""
     disturbance_ff_shrink_sigmas: float = tunable(1.0, "sigmas", 0.0, 10.0)
     """[sigmas] 0–10. Each axis's estimate d is flown as d·d²/(d² + (k·σ)²), σ its standard deviation (0: as it
     is): an estimate well above its σ (a steady wind's ~0.6 m/s²) is cancelled whole, one within it (indoor

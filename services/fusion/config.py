@@ -166,13 +166,16 @@ class FusionConfig:
         "initial σ of the wind per axis (at every navdata sample on the ground: the wind is learnt in the air)",
     )
     wind_process_noise_m_s_sqrt_s: float = _p(
-        0.1,
+        0.3,
         "m/s/√s",
         0.0,
         5.0,
-        "[sim] house-frontage gusts 0.15 m/s² RMS, τ 2 s ≈ 0.26 m/s of wind: 0.26/√s; [tuned] 0.1: in-process "
-        "hold house-frontage 0.105 m (0.2: 0.085, 0.05: 0.128), college-room 0.020 (0.2: 0.021); indoor "
-        "prediction (test_fusion_sim) 0.027 m/s (0.02: 0.026, 0.2: 0.031)",
+        "[sim] house-frontage gusts 0.15 m/s² RMS, τ 2 s ≈ 0.26 m/s of wind: 0.26/√s; [tuned] 2026-12, feed-forward "
+        "on (gate 0.25 m/s²), in-process hold seeds 0-4: house-frontage error after 0.060 m at 0.1 (the estimate "
+        "of d + c·w lagged the gusts by ~0.5 s), 0.038 at 0.2, 0.034 at 0.3 (seeds 5-9: 0.057, 0.054, 0.050); "
+        "college-room 8 seeds rms over the last 12 s 0.025 m at 0.1 and 0.3 (error after 0.022, 0.027); the cost: "
+        "indoor prediction (test_fusion_sim) 0.026 m/s at 0.1, 0.031 at 0.3 (σ_d 0.15 at 0.1 instead: 0.029, "
+        "house-frontage 0.044 m)",
         "random walk of the wind (the slow part of the gusts; the fast part is the disturbance)",
     )
     velocity_bias_states: bool = _flag(

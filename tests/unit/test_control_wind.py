@@ -13,6 +13,9 @@ import pytest
 from services.control.behaviours import BaselineMove, Done, Fly, init_program_steps
 from services.control.config import ControlConfig, InitConfig
 from services.control.controller import shrunk
+from services.fusion import model as m
+from services.fusion.config import GRAVITY_M_S2, FusionConfig
+from services.fusion.ekf import FusionFilter, NavSample
 from tests.unit.test_control_controller import NS, T0, FakePort, fstate, sv
 from tests.unit.test_control_feedforward import cancel_u, fly
 
@@ -88,3 +91,31 @@ def test_the_wind_prior_alone_is_not_leaned_into() -> None:
     assert drag_sigma > ControlConfig().disturbance_ff_max_sigma_m_s2
     assert fly((0.0, 0.58), var=(drag_sigma**2, drag_sigma**2)) == (0.0, 0.0)
     assert math.isfinite(cancel_u(0.58))
+
+
+class _Fixed:
+    def __init__(self, cmd: m.Command) -> None:
+        self.cmd = cmd
+
+    def segments(self, t0_ns: int, t1_ns: int) -> list[tuple[int, int, m.Command]]:
+        return [(t0_ns, t1_ns, self.cmd)]
+
+
+def test_the_gate_lets_a_holding_estimate_through_with_room_to_spare() -> None:
+    """Fusion's σ of d + c·w while holding in a learnt 1 m/s wind on navdata alone (~0.13 m/s²; ~0.10 with vision)
+    lies well below the gate, the wind's prior well above it: the former gate 0.1 m/s² sat at the holding σ, and a
+    σ of 0.101 switched the feed-forward off for a whole in-process hold (the wind's drag left to the PD, 9 cm)."""
+    fcfg = FusionConfig()
+    c = fcfg.drag_1_s
+    roll = math.atan(c * 1.0 / (fcfg.tilt_accel_gain * GRAVITY_M_S2))
+    u = roll / (fcfg.tilt_gain * fcfg.euler_angle_max_rad)
+    f = FusionFilter(fcfg, _Fixed(m.Command(roll=u, hover=False)))
+    for i in range(200 * 20):
+        f.process_navdata(NavSample(i * NS // 200, True, roll, 0.0, 0.3, 1.0, 0.0, 0.0, 0.0))
+    P = f.P
+    holding_sigma = math.sqrt(P[m.DY, m.DY] + c * c * P[m.WY, m.WY] + 2.0 * c * P[m.DY, m.WY])
+    gate = ControlConfig().disturbance_ff_max_sigma_m_s2
+    assert holding_sigma < 0.7 * gate, (holding_sigma, gate)
+    assert c * fcfg.wind_sigma_m_s > 2.0 * gate  # the prior alone stays out
+    roll_ff, _ = fly((0.0, 0.58), var=(holding_sigma**2, holding_sigma**2))
+    assert roll_ff > 0.95 * cancel_u(0.58)

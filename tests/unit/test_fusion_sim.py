@@ -104,8 +104,10 @@ def test_prediction_beats_the_unpredicted_state(fused: Replay) -> None:
 def test_disturbance_states_improve_the_prediction(flight: SimRun, fused: Replay) -> None:
     # The force states together: the fast disturbance d and the slow wind w (indoors w takes the trim error and the
     # slow part of the turbulence, which d alone carried before the wind states; d alone now adds ~nothing here).
+    # The wind's random walk is set for house-frontage's gusts (wind_process_noise_m_s_sqrt_s 0.3): indoors that
+    # costs some of the gain — 0.031 m/s against 0.034 without the force states (0.026 at the former 0.1).
     without = replay(flight, FusionConfig(disturbance_states=False, wind_states=False))
-    assert fused.predicted_velocity_rms < 0.9 * without.predicted_velocity_rms
+    assert fused.predicted_velocity_rms < 0.93 * without.predicted_velocity_rms
     assert fused.predicted_position_rms < without.predicted_position_rms
 
 

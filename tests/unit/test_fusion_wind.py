@@ -4,6 +4,7 @@ it did when the model could only call the steady tilt a fast disturbance (house-
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -105,3 +106,52 @@ def test_the_hover_leans_into_the_wind_and_the_ground_speed_stays_zero() -> None
     for _ in range(500):
         x = m.step(x, Command(hover=False), 0.01, p)
     assert x[m.VY] == pytest.approx(WIND_Y_M_S, abs=0.1)  # untilted: drifts with the air
+
+
+class _Switch:
+    """A command buffer: `before` until `t_ns`, `after` from then on."""
+
+    def __init__(self, before: Command, after: Command, t_ns: int) -> None:
+        self.before, self.after, self.t_ns = before, after, t_ns
+
+    def segments(self, t0_ns: int, t1_ns: int) -> list[tuple[int, int, Command]]:
+        if t1_ns <= self.t_ns:
+            return [(t0_ns, t1_ns, self.before)]
+        if t0_ns >= self.t_ns:
+            return [(t0_ns, t1_ns, self.after)]
+        return [(t0_ns, self.t_ns, self.before), (self.t_ns, t1_ns, self.after)]
+
+
+def _gust_rise_s(cfg: FusionConfig, gust_m_s2: float = 0.3) -> float:
+    """[s] How long after a gust starts the filter's external force d + c·w (what control leans against) has taken
+    63 % of it: a drone holding still in a learnt 1 m/s wind (10 s) whose hold law then rolls further into a
+    +y gust by exactly the tilt that cancels it (navdata: the new roll, still no ground speed)."""
+    c = cfg.drag_1_s
+    accel_per_tilt = cfg.tilt_accel_gain * GRAVITY_M_S2
+    per_u = cfg.tilt_gain * cfg.euler_angle_max_rad
+    r0 = math.atan(c * WIND_Y_M_S / accel_per_tilt)
+    r1 = math.atan((c * WIND_Y_M_S + gust_m_s2) / accel_per_tilt)
+    t_gust = 10 * NS
+    f = FusionFilter(cfg, _Switch(Command(roll=r0 / per_u, hover=False), Command(roll=r1 / per_u, hover=False), t_gust))
+    before = 0.0
+    for i in range(200 * 14):
+        t_ns = i * NS // 200
+        f.process_navdata(NavSample(t_ns, True, r0 if t_ns < t_gust else r1, 0.0, 0.3, 1.0, 0.0, 0.0, 0.0))
+        external = float(f.x[m.DY] + c * f.x[m.WY])
+        if t_ns < t_gust:
+            before = external
+        elif external - before >= 0.63 * gust_m_s2:
+            return (t_ns - t_gust) / NS
+    return math.inf
+
+
+def test_the_external_force_follows_a_gust_within_a_second() -> None:
+    """House-frontage's gusts (0.15 m/s² RMS, τ 2 s) are cancelled by control's feed-forward only as fast as fusion
+    sees them: the wind's random walk (wind_process_noise_m_s_sqrt_s) sets that. At the former 0.1 m/s/√s the
+    estimate took over a second (in the in-process hold it lagged the sim's gusts by ~0.5 s and the hold sat 6 cm
+    from its point, against 3.4 cm at 0.3)."""
+    cfg = FusionConfig()
+    rise = _gust_rise_s(cfg)
+    assert rise < 0.7, rise
+    slow = _gust_rise_s(dataclasses.replace(cfg, wind_process_noise_m_s_sqrt_s=0.1))
+    assert slow > 1.0 and rise < 0.65 * slow, (rise, slow)
