@@ -3,9 +3,15 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 
-.PHONY: setup run test test-slow lint bench clean
+.PHONY: setup bytecode run test test-slow lint bench clean
 
-setup: $(VENV)/.installed
+setup: $(VENV)/.installed bytecode
+
+# The project's bytecode, written here because PYTHONDONTWRITEBYTECODE=1 (set on some machines) stops every process
+# from caching it: each service start (and each supervisor restart) then compiles the sources again. Python still
+# reads .pyc files under that setting; compileall only rewrites those older than their source.
+bytecode: $(VENV)/.installed
+	$(BIN)/python -m compileall -q dronestab services schemas bench tests >/dev/null
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
