@@ -181,7 +181,7 @@ class HoldLaw:
 
 def shrunk(d: float, var: float, k_sigmas: float) -> float:
     """[m/s²] An estimate `d` with variance `var` shrunk towards 0 by d²/(d² + k²·var) (Wiener-like; `k_sigmas` 0:
-    unchanged): one well above its σ (a steady wind's drag, ~0.6 m/s² against σ ~0.06) passes whole, one within its
+    unchanged): one well above its σ (a steady wind's drag, ~0.6 m/s² against σ ~0.1) passes whole, one within its
     σ (indoor turbulence, ~0.02) is mostly left to the feedback, so its noise is not flown."""
     s2 = k_sigmas * k_sigmas * max(var, 0.0)
     if s2 <= 0.0:
@@ -211,6 +211,12 @@ LANDING_PROGRAMS = frozenset({"land", "geofence"})
 COASTING_BEHAVIOURS = (Hold, Goto)  # exactly these types (not the init manoeuvre's Settle, BaselineMove, ...)
 COAST_PREFIX = "coasting on navdata"
 INIT_BASELINE_RANGE_M = (0.02, 1.0)  # [m] an ops/init baseline_m must lie in ± this (room to fly, parallax)
+# [-] an ops/init baseline_m longer than the configured move climbs at least this x its length (InitConfig's
+# baseline_up_m sign, at most its 0.5 m bound): the vision service takes the map's scale from the altimeter only when
+# the move climbs steeply enough (mapper_core.ALTIMETER_MIN_DIRECTION_Z 0.3), else from the navdata-only length,
+# which drifts (gymnasium, 10-50 cm right + 15 cm up: -35..+67 % vs truth). 0.4: 1 m climbs 40 cm (direction 22 deg
+# up), so three long retries stay below the 2.5 m geofence.
+INIT_MIN_CLIMB_RATIO = 0.4
 
 
 class Controller:
@@ -596,7 +602,10 @@ class Controller:
             lo, hi = INIT_BASELINE_RANGE_M
             if not lo <= abs(req.baseline_m) <= hi:
                 return Ticket(False, f"init: baseline {req.baseline_m:.3f} m outside ±[{lo:.2f}, {hi:.2f}] m")
-            init = dataclasses.replace(init, baseline_right_m=req.baseline_m)
+            up = init.baseline_up_m
+            if abs(req.baseline_m) > abs(init.baseline_right_m):
+                up = math.copysign(min(max(abs(up), INIT_MIN_CLIMB_RATIO * abs(req.baseline_m)), 0.5), up)
+            init = dataclasses.replace(init, baseline_right_m=req.baseline_m, baseline_up_m=up)
         steps = init_program_steps(self.ops, init, self.cfg.goto)
         program = Program("init", steps, then=Hold())
         self.queue.replace(program, "map initialisation requested")

@@ -32,13 +32,23 @@ MISSIONS = ("hold-push", "hover")
 WAIT_SERVICES_S = 60.0  # [s] how long to wait for the needed services' liveliness
 CLIMB_S = 2.0  # [s] after the take-off reply, the firmware's climb settles
 SETTLE_S = 4.0  # [s] hold before the push
-INIT_ATTEMPTS = 3  # map initialisations tried before the mission gives up
+INIT_ATTEMPTS = 4  # map initialisations tried before the mission gives up
 INIT_RETRY_PAUSE_S = 1.0  # [s] between two init attempts (the drone settles, a stale state passes)
-# [m] after n failed manoeuvres the next flies 10 cm + n x this sideways (10, 30, 50 cm; paper: 10 cm). A far scene
+# [m] after n failed manoeuvres the next flies 10 cm + n x this sideways (10, 30, 50, 70 cm; paper: 10 cm). A far scene
 # needs it: gymnasium (~10 m), ideal motion, rotation prior: 20 cm 1-2 of 8 seeds initialise, 30 cm 3 of 8, 50 cm 6
 # of 8. 50 cm stays well inside the geofence (3 m radius).
 INIT_BASELINE_GROWTH_M = 0.20
 INIT_BASELINE_FIRST_M = 0.10  # [m] the control's default sideways move, which the first manoeuvre flies
+# [m] After a failure that says the scene is too far for the move (the images do not fix its direction, too little
+# parallax), the next manoeuvres fly at least these (the first, then the second onwards), alternately right and left
+# (80 cm right, 1 m left, 1 m right: the drone stays within a metre of its start): in a deep scene the 30/50 cm steps
+# are mostly wasted. Measured (gymnasium, ~20 m depth, recorded inits replayed against truth): the
+# 50 cm manoeuvre's real moves were 0.44-0.50 m (the navdata-only move drifts), median parallax 1.2-1.5 deg; the
+# images fixed the direction to 1.0-2.5 deg (1 sigma; its true error 1.9-7.6 deg), so 1 in 3 seeds never initialised
+# at 10/30/50 cm. The control allows up to 1 m (controller.INIT_BASELINE_RANGE_M).
+INIT_BASELINE_FAR_M = (0.8, 1.0)
+# the failure reasons (vision/init.py) that mean "move farther": the scene is deep for the baseline flown
+FAR_SCENE_REASONS = ("do not fix the direction of the move", "too little parallax")
 HOLD_RETRY_S = 10.0  # [s] how long a refused hold is asked again after the map initialisation
 VISION_USED_WAIT_S = 5.0  # [s] after the map is made, how long fusion may take to use the visual pose
 TAKEOFF_ATTEMPTS = 3  # take-off asked again while the link reports no navdata yet (a loaded machine at start)
@@ -75,18 +85,29 @@ class _Step(Exception):
     """A step that failed: the mission stops (and lands if flying)."""
 
 
+def next_init_baseline_m(failed: int, far: int) -> float | None:
+    """[m] The sideways move of the next `ops/init` after `failed` failed manoeuvres, `far` of them for want of
+    parallax (None: the control's default, the first manoeuvre; negative: to the left): 10, 30, 50, 70 cm, but at
+    least `INIT_BASELINE_FAR_M` once a far scene showed, every second far retry to the left (10, 80, -100, 100 cm)."""
+    if failed == 0:
+        return None
+    baseline = INIT_BASELINE_FIRST_M + INIT_BASELINE_GROWTH_M * failed
+    if far == 0:
+        return min(baseline, INIT_BASELINE_FAR_M[-1])
+    baseline = min(max(baseline, INIT_BASELINE_FAR_M[min(far, len(INIT_BASELINE_FAR_M)) - 1]), INIT_BASELINE_FAR_M[-1])
+    return baseline if far % 2 else -baseline
+
+
 def init_map(bus: Any, on_reply: Callable[[OpsReply], None], attempts: int = INIT_ATTEMPTS) -> OpsReply:
     """`ops/init` (the control's map-initialisation maneuver), retried `INIT_RETRY_PAUSE_S` apart when refused or
     failed; after a success, wait
     (bounded) until fusion uses the new map — it takes the visual pose after a few consistent frames, and `hold`
     needs that. Every reply goes to `on_reply`; returns the last."""
-    failed = 0
+    failed = far = 0
     for i in range(attempts):
         if i:
             time.sleep(INIT_RETRY_PAUSE_S)  # a refusal is instant (e.g. a state a moment old): let it pass
-        # After a manoeuvre that failed (too little parallax in a far scene, too few points tracked), fly a longer
-        # baseline: 10, 30, 50 cm.
-        baseline = None if failed == 0 else INIT_BASELINE_FIRST_M + INIT_BASELINE_GROWTH_M * failed
+        baseline = next_init_baseline_m(failed, far)
         reply: OpsReply = bus.request(
             "init", OpsRequest(verb="init", baseline_m=baseline, timeout_s=40.0, requester=bus.service), timeout_s=41.0
         )
@@ -95,6 +116,7 @@ def init_map(bus: Any, on_reply: Callable[[OpsReply], None], attempts: int = INI
             break
         if not reply.message.startswith("refused"):
             failed += 1
+            far += any(why in reply.message for why in FAR_SCENE_REASONS)
     if reply.ok:
         fusion = bus.subscribe_latest("fusion/state", FusionState)
         deadline = time.monotonic() + VISION_USED_WAIT_S

@@ -590,3 +590,21 @@ def test_init_takes_a_requested_baseline_within_its_range() -> None:
             targets.append(out.status.target)
     goal = targets[-1]
     assert (goal.x, goal.y) == pytest.approx((0.30, 0.0), abs=1e-9)
+
+
+@pytest.mark.parametrize(("baseline_m", "climb_m"), [(0.3, 0.15), (0.5, 0.20), (0.8, 0.32), (-1.0, 0.40)])
+def test_a_long_requested_baseline_climbs_in_proportion(baseline_m: float, climb_m: float) -> None:
+    """A baseline longer than the configured one climbs at least INIT_MIN_CLIMB_RATIO (0.4) x its length, either
+    side, so that the vision service can take the map's scale from the altimeter: 30 cm keeps the configured 15."""
+    cfg = dataclasses.replace(ControlConfig(), init=InitConfig(settle_min_s=0.1))
+    rig = Rig(cfg, FakePort(answer=True, message="kf"))
+    here = sv(yaw=math.pi / 2)  # facing world +y: right is world +x
+    rig.tick(fstate(rig.now + DT_NS, here, vision=False))
+    assert rig.request(verb="init", baseline_m=baseline_m).accepted
+    targets = []
+    for _ in range(30):
+        out = rig.tick(fstate(rig.now + DT_NS, here, vision=False))
+        if out.status.target is not None:
+            targets.append(out.status.target)
+    goal = targets[-1]
+    assert (goal.x, goal.y, goal.z) == pytest.approx((baseline_m, 0.0, here.z + climb_m), abs=1e-9)
