@@ -42,6 +42,7 @@ import numpy as np
 import numpy.typing as npt
 
 from dronestab.rotations import rot_z, rotation_world_body
+from dronestab.tunables import check_tunables, tunable
 from schemas.fusion_state import FusionState
 from schemas.keyframe import KeyframeCandidate
 from schemas.map_update import MapUpdate
@@ -65,32 +66,26 @@ Image = npt.NDArray[np.uint8]
 
 @dataclass(frozen=True)
 class InitProcedure:
-    """Tunables of the two-keyframe initialisation (units in the names)."""
+    """Tunables of the two-keyframe initialisation (units in the names; ranges checked as every config's)."""
 
-    default_baseline_m: float = 0.10  # [m] 0.02-1: the paper's sideways move when the filter cannot measure it
-    min_baseline_m: float = 0.03  # [m] 0.005-0.5: a filter displacement below this is not trusted as the baseline
-    max_candidate_wait_s: float = 3.0  # [s] 0.5-30: a keyframe candidate not in the map after this is given up
-    trail_every_frames: int = 3  # [frames] 1-30: between the init keyframes, every n-th frame goes to the mapper
-    # [ms] 0-200: an init keyframe's attitude is the mean navdata roll/pitch within +- this of the image's exposure
-    # (0: interpolated between the two samples around it). Measured on the bus (gymnasium, 7 inits, the relative
-    # rotation against truth, mean): interpolated 0.27 deg, +-10 ms 0.24, +-25 ms 0.26, +-50 ms 0.23; the newest
-    # navdata (before 2026-12) 0.35. With this in the service: 0.14-0.39 deg (7 other inits, RMS 0.26).
-    attitude_half_window_ms: float = 50.0
-    history_span_s: float = 3.0  # [s] 0.5-30: navdata and filter states kept to look up an exposure's attitude
+    default_baseline_m: float = tunable(0.10, "m", 0.02, 1.0)
+    """[m] 0.02–1. The paper's sideways move, used when the filter cannot measure it."""
+    min_baseline_m: float = tunable(0.03, "m", 0.005, 0.5)
+    """[m] 0.005–0.5. A filter displacement below this is not trusted as the baseline."""
+    max_candidate_wait_s: float = tunable(3.0, "s", 0.5, 30.0)
+    """[s] 0.5–30. A keyframe candidate not in the map after this is given up."""
+    trail_every_frames: int = tunable(3, "frames", 1, 30)
+    """[frames] 1–30. Between the init keyframes, every n-th frame goes to the mapper."""
+    attitude_half_window_ms: float = tunable(50.0, "ms", 0.0, 200.0)
+    """[ms] 0–200. An init keyframe's attitude is the mean navdata roll/pitch within ± this of the image's exposure
+    (0: interpolated between the two samples around it). Measured on the bus (gymnasium, 7 inits, the relative
+    rotation against truth, mean): interpolated 0.27 deg, ±10 ms 0.24, ±25 ms 0.26, ±50 ms 0.23; the newest
+    navdata (before 2026-12) 0.35. With this in the service: 0.14–0.39 deg (7 other inits, RMS 0.26)."""
+    history_span_s: float = tunable(3.0, "s", 0.5, 30.0)
+    """[s] 0.5–30. Navdata and filter states kept to look up an exposure's attitude."""
 
     def __post_init__(self) -> None:
-        if not 0.02 <= self.default_baseline_m <= 1.0:
-            raise ValueError(f"default_baseline_m {self.default_baseline_m} must be in [0.02, 1] m")
-        if not 0.005 <= self.min_baseline_m <= 0.5:
-            raise ValueError(f"min_baseline_m {self.min_baseline_m} must be in [0.005, 0.5] m")
-        if not 1 <= self.trail_every_frames <= 30:
-            raise ValueError(f"trail_every_frames {self.trail_every_frames} must be in [1, 30]")
-        if not 0.5 <= self.max_candidate_wait_s <= 30.0:
-            raise ValueError(f"max_candidate_wait_s {self.max_candidate_wait_s} must be in [0.5, 30] s")
-        if not 0.0 <= self.attitude_half_window_ms <= 200.0:
-            raise ValueError(f"attitude_half_window_ms {self.attitude_half_window_ms} must be in [0, 200] ms")
-        if not 0.5 <= self.history_span_s <= 30.0:
-            raise ValueError(f"history_span_s {self.history_span_s} must be in [0.5, 30] s")
+        check_tunables(self, ValueError)
 
 
 @dataclass
