@@ -139,6 +139,9 @@ class TrackerConfig:
     # [-] frozen when the picture's attitude spread (energy) is below this fraction of navdata's (0.25: half the
     # amplitude). Tracking: >= 0.39 in 99.9 % of hold windows; frozen: 0.000-0.01.
     freeze_still_ratio: float = tunable(0.25, "-", 0.01, 0.9)
+    # [deg] ... and the picture's own RMS attitude excursion in the window is below this (frozen: 0.005 deg; a track
+    # that under-reports a large turn right after the init, a rotation passing partly as a translation: 0.58 deg)
+    freeze_still_max_deg: float = tunable(0.1, "deg", 0.001, 5.0)
     # [-] frozen ends when the picture follows navdata again: (vision - navdata) energy below this fraction of
     # navdata's (tracking: <= 0.35 in 99.9 % of hold windows) ...
     freeze_follow_ratio: float = tunable(0.5, "-", 0.01, 0.99)

@@ -33,7 +33,11 @@ The test, over the frames of the last `window_s` (at least `min_frames` of them;
 - stillness: `E_vis / E_nav <= still_ratio_on`: the picture turned less than sqrt(still_ratio_on) of what navdata
   says the drone turned (0.25: half the amplitude). A tracker following the drone gives ~1 (noise adds to both;
   the gate keeps navdata's noise below a quarter of E_nav), a frozen picture ~0 (measured 1e-3 - 1e-2). No noise
-  level of the tracker enters: a noisier track only raises E_vis, away from the threshold.
+  level of the tracker enters: a noisier track only raises E_vis, away from the threshold;
+- and the picture itself barely turned: its RMS excursion sqrt(E_vis / n) <= `still_max_rad`. A frozen picture
+  moves 0.005 deg; a tracked one that under-reports a large turn — right after the initialisation, when the
+  two-keyframe map's depths let a rotation pass partly as a translation — still moves: measured on the bus, 0.58 deg
+  against navdata's 1.30 deg (E_vis / E_nav 0.20) during the move back after the init, a false freeze without it.
 
 Once frozen, it stays frozen until the picture is seen to follow the drone again: gate passed and
 `E_res / E_nav <= follow_ratio_off`, E_res the energy of (vision - navdata) about its window mean (tracking: below
@@ -101,6 +105,7 @@ class FreezeDetector:
         nav_sigma_rad: float = math.radians(0.05),
         min_motion_ratio: float = 4.0,
         still_ratio_on: float = 0.25,
+        still_max_rad: float = math.radians(0.1),
         follow_ratio_off: float = 0.5,
         moving_ratio: float = 0.5,
         release_s: float = 1.0,
@@ -117,6 +122,8 @@ class FreezeDetector:
             raise ValueError(f"still_ratio_on {still_ratio_on} must be in (0, 1)")
         if not 0.0 < follow_ratio_off < 1.0:
             raise ValueError(f"follow_ratio_off {follow_ratio_off} must be in (0, 1)")
+        if not (math.isfinite(still_max_rad) and still_max_rad > 0.0):
+            raise ValueError(f"still_max_rad {still_max_rad} must be > 0 rad")
         if not still_ratio_on < moving_ratio:
             raise ValueError(f"moving_ratio {moving_ratio} must exceed still_ratio_on {still_ratio_on}")
         if not (math.isfinite(release_s) and release_s > 0.0):
@@ -126,6 +133,7 @@ class FreezeDetector:
         self.nav_var = nav_sigma_rad**2
         self.min_motion_ratio = min_motion_ratio
         self.still_ratio_on = still_ratio_on
+        self.still_max_var = still_max_rad**2
         self.follow_ratio_off = follow_ratio_off
         self.moving_ratio = moving_ratio
         self.release_ns = int(release_s * 1e9)
@@ -145,6 +153,7 @@ class FreezeDetector:
             nav_sigma_rad=math.radians(cfg.freeze_nav_sigma_deg),
             min_motion_ratio=cfg.freeze_min_motion_ratio,
             still_ratio_on=cfg.freeze_still_ratio,
+            still_max_rad=math.radians(cfg.freeze_still_max_deg),
             follow_ratio_off=cfg.freeze_follow_ratio,
             moving_ratio=cfg.freeze_moving_ratio,
             release_s=cfg.freeze_release_s,
@@ -189,7 +198,7 @@ class FreezeDetector:
         follow = e_res / e_nav if e_nav > 0.0 else math.inf
         was = self.frozen
         if motion >= self.min_motion_ratio:
-            if not was and still <= self.still_ratio_on:
+            if not was and still <= self.still_ratio_on and e_vis / n <= self.still_max_var:
                 self.frozen = True
                 self.detections += 1
             elif was:

@@ -90,6 +90,25 @@ def test_a_motionless_drone_is_never_frozen_even_with_an_exactly_repeated_pictur
         assert not any(run(FreezeDetector(nav_sigma_rad=sigma), still, noisy(still, VIS_SIGMA, 20 + seed), nav))
 
 
+def test_a_track_that_under_reports_a_large_turn_is_not_frozen() -> None:
+    """Right after the initialisation the two-keyframe map lets a rotation pass partly as a translation: measured on
+    the bus, the picture turned 0.58 deg RMS while navdata turned 1.30 deg (energy ratio 0.20, below the still ratio).
+    The picture still moves far more than a frozen one (0.005 deg): not frozen."""
+    t = np.arange(60) / 30.0
+    turn = np.stack([np.radians(3.0) * np.sin(2 * math.pi * 1.0 * t), np.radians(1.0) * np.sin(2 * math.pi * t)], 1)
+    vis = noisy(0.4 * turn, VIS_SIGMA, 30)
+    det = FreezeDetector()
+    checks = [det.update(i * FRAME_NS, (float(vis[i, 0]), float(vis[i, 1])), (float(turn[i, 0]), float(turn[i, 1])))
+              for i in range(len(t))]  # fmt: skip
+    decided = [c for c in checks if not math.isnan(c.still_ratio)]
+    assert decided and max(c.still_ratio for c in decided) < FreezeDetector().still_ratio_on  # the ratio alone fires
+    assert not any(c.frozen for c in checks) and det.detections == 0
+    # Without the picture's own bound it would have been declared frozen.
+    loose = FreezeDetector(still_max_rad=math.radians(5.0))
+    assert any(loose.update(i * FRAME_NS, (float(vis[i, 0]), float(vis[i, 1])),
+                            (float(turn[i, 0]), float(turn[i, 1]))).frozen for i in range(len(t)))  # fmt: skip
+
+
 def test_no_navdata_no_verdict() -> None:
     t = np.arange(300) / 30.0
     truth = hover_attitude(t)
