@@ -457,16 +457,19 @@ class Bus:
                 return keys
             time.sleep(0.05)
 
-    def alive_services(self, timeout_s: float = 1.0) -> set[str]:
-        """Which services of this drone hold a liveliness token right now (waits up to `timeout_s` when no other
-        service than this one answers)."""
+    def alive_services(self, timeout_s: float = 1.0, expect: set[str] | None = None) -> set[str]:
+        """Which services of this drone hold a liveliness token right now (asks again, up to `timeout_s`, while no
+        other service than this one answers, or with `expect` while one of those names is missing: a query now and
+        then returns only part of the tokens)."""
         prefix = topics.alive_key(self.drone_id, "")
 
         def names(keys: set[str]) -> set[str]:
             return {k[len(prefix) :] for k in keys}
 
-        return names(self._liveliness_keys(topics.alive_key(self.drone_id, "*"), timeout_s,
-                                           lambda k: bool(names(k) - {self.service})))  # fmt: skip
+        def enough(keys: set[str]) -> bool:
+            return expect <= names(keys) if expect else bool(names(keys) - {self.service})
+
+        return names(self._liveliness_keys(topics.alive_key(self.drone_id, "*"), timeout_s, enough))
 
     def service_starts(self, timeout_s: float = 1.0, expect: set[str] | None = None) -> dict[str, topics.ServiceStart]:
         """When and where each alive service of this drone started (the newest start per name); asks again until

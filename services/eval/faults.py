@@ -470,8 +470,9 @@ def _fly(
     time.sleep(max(0.0, (t_end_ns - time.time_ns()) / 1e9))
     for th in garbage_threads:
         th.join(timeout=10.0)
-    alive = bus.alive_services(timeout_s=1.0)
-    missing = {"sim", "link", "fusion", "control"} - alive
+    core = {"sim", "link", "fusion", "control"}
+    alive = bus.alive_services(timeout_s=2.0, expect=core)  # a partial answer is asked again
+    missing = core - alive
     if missing:
         row.services_alive = False
         row.message = f"not alive on the bus: {', '.join(sorted(missing))}"
