@@ -85,6 +85,7 @@ class DecoderStats:
     skipped_before_idr: int = 0  # units dropped while waiting for an IDR (at start, or after an error)
     empty_units: int = 0  # zero-length units ignored (an empty packet would flush FFmpeg for good)
     errors: int = 0  # units FFmpeg rejected
+    corrupt: int = 0  # frames FFmpeg decoded with concealed errors (AVFrame corrupt flag)
     resets: int = 0  # codec contexts recreated after FFmpeg entered its end-of-stream state
 
 
@@ -97,11 +98,16 @@ class H264Decoder:
     back within 1 grey level).
     """
 
-    def __init__(self, fmt: ImageFormat = "gray", *, strict: bool = False) -> None:
+    def __init__(self, fmt: ImageFormat = "gray", *, strict: bool = False, drop_corrupt: bool = False) -> None:
         if fmt not in ("gray", "bgr24"):
             raise ValueError(f"fmt must be 'gray' or 'bgr24', not {fmt!r}")
         self.fmt: ImageFormat = fmt
         self.strict = strict
+        # A frame FFmpeg flags corrupt (damaged slices it concealed) is dropped and the decoder waits for the next
+        # IDR: the P-frames after it predict from the damaged picture and carry its errors, unflagged, to the end
+        # of the GOP (measured on the simulator's stream: 4 damaged records flagged, the 16 after them not). For a
+        # tracker, a wrong picture is worse than none (the vision service sets it; viewers keep showing them).
+        self.drop_corrupt = drop_corrupt
         self.stats = DecoderStats()
         self._synced = False
         self._ctx = self._open()
@@ -157,6 +163,10 @@ class H264Decoder:
                 self.stats.resets += 1
             if self.strict:
                 raise VideoDecodeError(f"H.264 access unit of {len(access_unit)} bytes: {exc}") from exc
+            return []
+        if self.drop_corrupt and any(f.is_corrupt for f in frames):
+            self.stats.corrupt += 1
+            self._synced = False
             return []
         self.stats.frames += len(out)
         return out

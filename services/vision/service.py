@@ -134,7 +134,7 @@ class VisionService:
         self.init_answer = threading.Condition(self.lock)
         self.stopped = threading.Event()
         self._stop = threading.Event()
-        self._decoder = H264Decoder("gray")
+        self._decoder = H264Decoder("gray", drop_corrupt=True)  # a damaged picture would track to a wrong pose
         self._units: queue.Queue[VideoFrame] = queue.Queue(VIDEO_QUEUE_MAX)
         self._maps: queue.Queue[MapUpdate] = queue.Queue(100)
         self._newest: tuple[np.ndarray, int, int] | None = None

@@ -155,3 +155,38 @@ def test_mp4_writer_without_idr_writes_nothing(tmp_path: Path, records: list[Pav
     assert not path.exists()
     with pytest.raises(ValueError):
         writer.write(records[0].payload, 2)
+
+
+def test_drop_corrupt_drops_a_damaged_picture_and_waits_for_the_next_idr() -> None:
+    """The simulator's H.264 (GOP 30) with 4 P-frame records damaged: FFmpeg conceals them and flags only those 4
+    corrupt; with `drop_corrupt` (the vision service) nothing from the first damaged one to the next IDR comes out,
+    then the stream decodes again; without it every frame comes out. The real capture is never flagged."""
+    from services.sim.wire import VIDEO_BIT_RATE_BPS, H264Encoder
+
+    rng = np.random.default_rng(1)
+    enc = H264Encoder(30, VIDEO_BIT_RATE_BPS)
+    base = np.random.default_rng(0).integers(0, 256, (360, 640), dtype=np.uint8)
+    units = []
+    for k in range(40):
+        image = np.roll(base, k, axis=1)  # a scene that moves: P-frames that carry real data
+        for au, ftype in enc.encode(image):
+            data = bytearray(au)
+            if 10 <= k < 14:  # damage ~2 % of the payload bytes (the SPS/PPS and slice headers mostly survive)
+                for i in rng.integers(40, len(data), size=max(1, len(data) // 50)).tolist():
+                    data[i] = int(rng.integers(0, 256))
+            units.append((k, bytes(data), ftype))
+    keep, drop = H264Decoder("gray"), H264Decoder("gray", drop_corrupt=True)
+    kept = {k for k, data, ftype in units if keep.decode(data, FrameType.IDR if ftype else FrameType.P)}
+    out = {k for k, data, ftype in units if drop.decode(data, FrameType.IDR if ftype else FrameType.P)}
+    assert kept == set(range(40))  # concealed, not rejected: every picture comes out without the option
+    assert keep.stats.corrupt == 0 and drop.stats.corrupt >= 1
+    first_bad = min(set(range(40)) - out)
+    assert 10 <= first_bad <= 13
+    assert out == set(range(first_bad)) | set(range(30, 40))  # nothing until the IDR at frame 30
+    assert drop.stats.errors == 0
+
+
+def test_the_real_capture_is_never_flagged_corrupt(records: list[PaveRecord]) -> None:
+    decoder = H264Decoder(drop_corrupt=True)
+    frames = [decoder.decode(r.payload, r.header.frame_type) for r in records]
+    assert all(len(f) == 1 for f in frames) and decoder.stats.corrupt == 0
