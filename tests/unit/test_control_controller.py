@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 from schemas.control_command import ControlCommand
 from schemas.fusion_state import FusionState
-from schemas.geometry import StateVector
+from schemas.geometry import StateVector, Vec3
 from schemas.navdata import Navdata
 from schemas.ops import OpsReply, OpsRequest
 from services.control.behaviours import (
@@ -573,22 +573,33 @@ def test_controller_commands_stay_in_range(seq, goto) -> None:
                 assert -1.0 <= v <= 1.0 and math.isfinite(v)
 
 
-def test_init_takes_a_requested_baseline_within_its_range() -> None:
-    """ops/init with `baseline_m` (the mission's retry after a failed manoeuvre in a far scene) flies that
-    sideways baseline; one outside ±[0.02, 1] m is refused with the range."""
+def _init_rig() -> tuple[Rig, StateVector]:
+    """A rig whose init keyframes are answered at once, facing world +y (right is world +x), and its state."""
     cfg = dataclasses.replace(ControlConfig(), init=InitConfig(settle_min_s=0.1))
     rig = Rig(cfg, FakePort(answer=True, message="kf"))
-    here = sv(yaw=math.pi / 2)  # facing world +y: right is world +x
+    here = sv(yaw=math.pi / 2)
     rig.tick(fstate(rig.now + DT_NS, here, vision=False))
-    t = rig.request(verb="init", baseline_m=1.5)
-    assert not t.accepted and "outside ±[0.02, 1.00] m" in t.message
-    assert rig.request(verb="init", baseline_m=0.3).accepted
+    return rig, here
+
+
+def _init_goal(rig: Rig, here: StateVector) -> Vec3:
+    """The last target of the init manoeuvre over 30 ticks at `here`."""
     targets = []
     for _ in range(30):
         out = rig.tick(fstate(rig.now + DT_NS, here, vision=False))
         if out.status.target is not None:
             targets.append(out.status.target)
-    goal = targets[-1]
+    return targets[-1]
+
+
+def test_init_takes_a_requested_baseline_within_its_range() -> None:
+    """ops/init with `baseline_m` (the mission's retry after a failed manoeuvre in a far scene) flies that
+    sideways baseline; one outside ±[0.02, 1] m is refused with the range."""
+    rig, here = _init_rig()
+    t = rig.request(verb="init", baseline_m=1.5)
+    assert not t.accepted and "outside ±[0.02, 1.00] m" in t.message
+    assert rig.request(verb="init", baseline_m=0.3).accepted
+    goal = _init_goal(rig, here)
     assert (goal.x, goal.y) == pytest.approx((0.30, 0.0), abs=1e-9)
 
 
@@ -596,15 +607,7 @@ def test_init_takes_a_requested_baseline_within_its_range() -> None:
 def test_a_long_requested_baseline_climbs_in_proportion(baseline_m: float, climb_m: float) -> None:
     """A baseline longer than the configured one climbs at least INIT_MIN_CLIMB_RATIO (0.4) x its length, either
     side, so that the vision service can take the map's scale from the altimeter: 30 cm keeps the configured 15."""
-    cfg = dataclasses.replace(ControlConfig(), init=InitConfig(settle_min_s=0.1))
-    rig = Rig(cfg, FakePort(answer=True, message="kf"))
-    here = sv(yaw=math.pi / 2)  # facing world +y: right is world +x
-    rig.tick(fstate(rig.now + DT_NS, here, vision=False))
+    rig, here = _init_rig()
     assert rig.request(verb="init", baseline_m=baseline_m).accepted
-    targets = []
-    for _ in range(30):
-        out = rig.tick(fstate(rig.now + DT_NS, here, vision=False))
-        if out.status.target is not None:
-            targets.append(out.status.target)
-    goal = targets[-1]
+    goal = _init_goal(rig, here)
     assert (goal.x, goal.y, goal.z) == pytest.approx((baseline_m, 0.0, here.z + climb_m), abs=1e-9)

@@ -53,22 +53,27 @@ def world():
     }
 
 
-def _truth_errors(m: Map, world) -> tuple[np.ndarray, np.ndarray]:
-    """Per point with a trustworthy truth (its 3x3 inverse-depth neighbourhood varies < 2 %, so no depth edge):
-    position error [m] and distance ratio map / truth from keyframe 1's centre (the map origin)."""
-    inv = world["inv_depth1"]
-    R1 = world["T1"][:3, :3]
-    errs, ratios = [], []
+def truth_pairs(m: Map, inv: np.ndarray, R1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(map position, true position) [m] of every point with a trustworthy truth (its 3x3 inverse-depth
+    neighbourhood in keyframe 1 varies < 2 %, so no depth edge), both in the map frame: world rotation, origin at
+    keyframe 1 (R1 its rotation)."""
+    est, true = [], []
     for p in m.points.values():
         u, v = (round(float(x)) for x in p.source_uv)
         w = inv[v - 1 : v + 2, u - 1 : u + 2]
         if w.size < 9 or w.min() <= 0 or w.max() / w.min() > 1.02:
             continue
         xy = CAMERA.unproject(p.source_uv[None])[0]
-        p_true = R1 @ (np.r_[xy, 1.0] / float(inv[v, u]))  # map frame: world rotation, origin at keyframe 1
-        errs.append(np.linalg.norm(p.p_world - p_true))
-        ratios.append(np.linalg.norm(p.p_world) / np.linalg.norm(p_true))
-    return np.array(errs), np.array(ratios)
+        est.append(p.p_world)
+        true.append(R1 @ (np.r_[xy, 1.0] / float(inv[v, u])))
+    return np.reshape(est, (-1, 3)), np.reshape(true, (-1, 3))
+
+
+def _truth_errors(m: Map, world) -> tuple[np.ndarray, np.ndarray]:
+    """Per point with a trustworthy truth: position error [m] and distance ratio map / truth from keyframe 1's
+    centre (the map origin)."""
+    est, true = truth_pairs(m, world["inv_depth1"], world["T1"][:3, :3])
+    return np.linalg.norm(est - true, axis=1), np.linalg.norm(est, axis=1) / np.linalg.norm(true, axis=1)
 
 
 def _check_map(res: InitResult, world) -> None:

@@ -17,6 +17,7 @@ from services.vision.init import Initialiser, InitResult
 from services.vision.map import Map
 from services.vision.mapper_config import InitConfig
 from services.vision.se3 import exp_so3
+from tests.unit.test_vision_init import truth_pairs
 
 CAMERA = FovCamera.ardrone2_front()
 
@@ -53,15 +54,8 @@ def test_known_rotation_recovers_a_small_parallax_translation_with_outliers():
 
 def _depth_ratio(m: Map, inv: np.ndarray, R1: np.ndarray) -> float:
     """Median distance ratio map / truth from keyframe 1's centre of the points with a trustworthy truth."""
-    ratios = []
-    for p in m.points.values():
-        u, v = (round(float(x)) for x in p.source_uv)
-        w = inv[v - 1 : v + 2, u - 1 : u + 2]
-        if w.size < 9 or w.min() <= 0 or w.max() / w.min() > 1.02:
-            continue
-        xy = CAMERA.unproject(p.source_uv[None])[0]
-        ratios.append(np.linalg.norm(p.p_world) / np.linalg.norm(R1 @ (np.r_[xy, 1.0] / float(inv[v, u]))))
-    return float(np.median(ratios))
+    est, true = truth_pairs(m, inv, R1)
+    return float(np.median(np.linalg.norm(est, axis=1) / np.linalg.norm(true, axis=1)))
 
 
 @pytest.fixture(scope="module")

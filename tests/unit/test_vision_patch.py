@@ -54,6 +54,21 @@ def keyframe_pose(scene: str = "college-room") -> np.ndarray:
     return renderer(scene).scene.takeoff_camera_pose()
 
 
+def h264_frames(pose_of, n_frames: int, scene: str, seed0: int) -> tuple[np.ndarray, ...]:
+    """Frames 0..n_frames rendered at pose_of(k) (render seed seed0 + k) through the simulator's H.264 encoder and
+    the link's decoder: the pictures the tracker sees in flight."""
+    from services.link.video_decode import H264Decoder
+    from services.sim.wire import VIDEO_BIT_RATE_BPS, H264Encoder
+
+    enc, dec = H264Encoder(30, VIDEO_BIT_RATE_BPS), H264Decoder("gray")
+    out = []
+    for k in range(n_frames + 1):
+        decoded = [f for au, _ in enc.encode(render(pose_of(k), seed=seed0 + k, scene=scene)) for f in dec.decode(au)]
+        assert len(decoded) == 1
+        out.append(np.ascontiguousarray(decoded[0].image[: CAMERA.height]))
+    return tuple(out)
+
+
 def moved(T_world_cam: np.ndarray, xi_cam) -> np.ndarray:
     """The pose moved by a camera-frame twist (rho [m], phi [rad]): T_world_cam @ exp(xi)."""
     return T_world_cam @ exp_se3(np.asarray(xi_cam, dtype=float))

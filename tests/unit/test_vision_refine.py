@@ -14,8 +14,6 @@ import functools
 import numpy as np
 import pytest
 
-from services.link.video_decode import H264Decoder
-from services.sim.wire import VIDEO_BIT_RATE_BPS, H264Encoder
 from services.vision.config import TrackerConfig
 from services.vision.features import build_pyramid, detect_fast
 from services.vision.map import Map
@@ -24,7 +22,7 @@ from services.vision.se3 import inverse
 from services.vision.synthetic import truth_map
 from services.vision.tracker import Tracker, detect_corners, make_keyframe
 from tests.unit import test_vision_low_texture as bare_wall
-from tests.unit.test_vision_patch import CAMERA, keyframe_pose, moved, render, renderer
+from tests.unit.test_vision_patch import CAMERA, h264_frames, keyframe_pose, moved, renderer
 
 SCENE = "gymnasium"
 N_FRAMES = 16
@@ -41,15 +39,7 @@ def trajectory_pose(k: int) -> np.ndarray:
 @functools.lru_cache(maxsize=1)
 def frames() -> tuple[np.ndarray, ...]:
     """Frames 0..N_FRAMES through the simulator's H.264 encoder and the link's decoder (frame 0 is the map's)."""
-    enc, dec = H264Encoder(30, VIDEO_BIT_RATE_BPS), H264Decoder("gray")
-    out = []
-    for k in range(N_FRAMES + 1):
-        decoded = [
-            f for au, _ in enc.encode(render(trajectory_pose(k), seed=700 + k, scene=SCENE)) for f in dec.decode(au)
-        ]
-        assert len(decoded) == 1
-        out.append(np.ascontiguousarray(decoded[0].image[: CAMERA.height]))
-    return tuple(out)
+    return h264_frames(trajectory_pose, N_FRAMES, SCENE, 700)
 
 
 def gym_map() -> Map:
