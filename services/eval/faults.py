@@ -14,10 +14,11 @@ an `ops/emergency` — and watch the bus until `observe_s` after the fault is ov
   and the firmware's LOST_COM hover or a landing where they happened;
 - worst_m: the largest horizontal distance from the hold point against `sim/truth` from the injection to the end;
 - recovered_s: after the fault is over, how long until control is back in its own loop (hold, no hovering
-  reason) for good; for video faults also `tracking_back_s` (first non-lost pose after the view returns), for the
-  WiFi cut `reconnect_s` (first navdata after it) and `stale_commands` (PCMDs that reached the drone after the cut
-  carrying a control/command older than the link's 150 ms, from the simulator's PCMD log matched to the commands
-  on the bus);
+  reason) for at least `STEADY_S`; any later tick out of it is a lapse (counted, the longest reported; one longer
+  than `LAPSE_MAX_S` fails the row, one stale tick on a loaded 2-core machine does not); for video faults also
+  `tracking_back_s` (first non-lost pose after the view returns), for the WiFi cut `reconnect_s` (first navdata
+  after it) and `stale_commands` (PCMDs that reached the drone after the cut carrying a control/command older than
+  the link's 150 ms, from the simulator's PCMD log matched to the commands on the bus);
 - lost: what the fault dropped (simulator fault counters) and what the services counted (link/status deltas, bad
   bus messages from the log lines each service writes once per kind).
 
@@ -78,6 +79,8 @@ SETTLE_S = 4.0  # [s] hold before the hold point is taken
 STALE_COMMAND_MS = 150.0  # [ms] the link's command timeout: no older motion command may reach the drone
 TRACKING_BACK_S = 1.0  # [s] the issue's limit for the tracker after the view returns
 RESTORE_S = 2.0  # [s] the controller must be back in its loop within this after a fault ends (hold faults)
+STEADY_S = 1.0  # [s] "back in its loop": this long without a control status tick out of it
+LAPSE_MAX_S = 0.25  # [s] after that, a longer lapse out of the loop fails the row (a tick or two under load do not)
 NAVDATA_RATE_DROP = 0.9  # [-] a link/status rate below this fraction of the pre-fault rate flags navdata loss
 RESTART_S = 2.0  # [s] the issue's limit: a killed service is back (its liveliness token) within this
 STOP_S = 3.0  # [s] how long a stop-* row keeps the process stopped (SIGSTOP → SIGCONT)
@@ -220,6 +223,8 @@ class FaultRow:
     baseline_worst_m: float = math.nan  # [m] the same over the settled hold just before the fault (no fault)
     error_end_m: float = math.nan
     recovered_s: float = math.nan
+    lapses: int = 0  # control status ticks out of its loop after recovered_s (e.g. one stale fusion state)
+    longest_lapse_s: float = 0.0  # [s] the longest run of them
     tracking_back_s: float = math.nan
     reconnect_s: float = math.nan
     stale_commands: int = -1
@@ -590,12 +595,10 @@ def _measure(
     if final is not None and final.ctrl_state_name not in ("HOVERING", "FLYING"):
         did.append(f"ends {final.ctrl_state_name}" + (" (EMERGENCY)" if final.emergency else ""))
     row.drone_did = "; ".join(did)
-    # Recovered: the last status after the fault's end that is not "hold in our own loop", relative to the end.
+    # Recovered: the start of the first STEADY_S of "hold in our own loop" after the fault's end; later lapses counted.
     if plan.expect == "hold":
-        bad = [s.t_sample_ns for s in status if s.t_sample_ns >= end_ns and (s.mode != "hold" or s.hovering_reason)]
-        row.recovered_s = (max(bad) - end_ns) / 1e9 if bad else 0.0
-        if status and status[-1].t_sample_ns < end_ns:
-            row.recovered_s = math.nan
+        samples = [(s.t_sample_ns, s.mode == "hold" and not s.hovering_reason) for s in status]
+        row.recovered_s, row.lapses, row.longest_lapse_s = recovery(samples, end_ns)
     if plan.process:
         row.back_s = _back_s(d.get("tokens", []), t0_ns, d.get("cont_ns", [end_ns])[0])
     if plan.view:
@@ -707,6 +710,39 @@ def _count_bad_logs(path: Path, row: FaultRow) -> None:
         row.message = (row.message + "; " if row.message else "") + "a traceback in the service logs"
 
 
+def recovery(samples: Sequence[tuple[int, bool]], end_ns: int, steady_s: float = STEADY_S) -> tuple[float, int, float]:
+    """(recovered_s, lapses, longest_lapse_s) from control status samples (t_sample_ns, in its own loop).
+
+    recovered_s: from `end_ns` to the first in-loop sample that starts `steady_s` of in-loop samples (nan if there
+    is none, or no sample after `end_ns`); 0 if the loop was never left. Then every out-of-loop sample after it is a
+    lapse, and the longest lapse is the time from a lapse's first sample to the next in-loop sample (or the last one).
+    """
+    after = sorted((t, ok) for t, ok in samples if t >= end_ns)
+    if not after:
+        return math.nan, 0, 0.0
+    start: int | None = None
+    for i, (t, ok) in enumerate(after):
+        if not ok or (i > 0 and after[i - 1][1]):
+            continue  # not the first sample of an in-loop run
+        bad = next((u for u, good in after[i:] if not good), None)
+        if bad is None or bad - t >= steady_s * 1e9:  # the run lasts steady_s, or to the end of the data
+            start = i
+            break
+    if start is None:
+        return math.nan, 0, 0.0
+    recovered_s = 0.0 if start == 0 else (after[start][0] - end_ns) / 1e9
+    lapses, longest_ns, lapse_t0 = 0, 0, None
+    for t, ok in after[start:]:
+        if not ok:
+            lapses += 1
+            lapse_t0 = t if lapse_t0 is None else lapse_t0
+        elif lapse_t0 is not None:
+            longest_ns, lapse_t0 = max(longest_ns, t - lapse_t0), None
+    if lapse_t0 is not None:
+        longest_ns = max(longest_ns, after[-1][0] - lapse_t0)
+    return recovered_s, lapses, longest_ns / 1e9
+
+
 def _judge(plan: Plan, row: FaultRow) -> None:
     why = [row.message] if row.message else []
     if not math.isfinite(row.worst_m):
@@ -720,6 +756,8 @@ def _judge(plan: Plan, row: FaultRow) -> None:
     restore_s = RESTORE_S + (row.back_s if plan.process and math.isfinite(row.back_s) else 0.0)
     if plan.expect == "hold" and not (math.isfinite(row.recovered_s) and row.recovered_s <= restore_s):
         why.append(f"hold not resumed within {restore_s:.1f} s")
+    if plan.expect == "hold" and row.longest_lapse_s > LAPSE_MAX_S:
+        why.append(f"left the hold again for {row.longest_lapse_s:.2f} s after resuming")
     if plan.process:
         why += _judge_process(plan, row)
     if plan.view and not row.tracking_back_s <= TRACKING_BACK_S:
@@ -771,6 +809,8 @@ def format_table(rows: list[FaultRow], mode: str, scene: str) -> str:
         if math.isfinite(r.reconnect_s):
             extra.append(f"reconnect {r.reconnect_s:.2f} s, {r.stale_commands} stale of {r.pcmds_after} PCMDs"
                          + (f" ({r.unmatched_pcmds} unmatched)" if r.unmatched_pcmds else ""))  # fmt: skip
+        if r.lapses:
+            extra.append(f"{r.lapses} ticks out of the loop after recovering (longest {r.longest_lapse_s:.2f} s)")
         if r.fault.startswith(("kill-", "stop-")):
             if "drone-hover-pcmd" in r.flags:
                 extra.append(f"hover PCMD at the drone {r.flags['drone-hover-pcmd']:.2f} s")

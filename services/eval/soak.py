@@ -298,8 +298,8 @@ def sim_config(opts: SoakOptions, path: Path) -> Path:
 
 
 def stack_specs(opts: SoakOptions, address: str, work: Path) -> list[ServiceSpec]:
-    """The services of `dronestab up --sim SCENE` (with `--oracle-vision` in oracle mode), no viewer or recorder;
-    the simulator with a battery that lasts the run (`sim_config`)."""
+    """The services of `dronestab up --sim SCENE` (with `--oracle-vision` in oracle mode), no viewer or recorder:
+    the same resume files and warm vision spare; the simulator with a battery that lasts the run (`sim_config`)."""
     sim = ["sim", "--scene", opts.scene, "--address", address, "--seed", str(opts.seed), "--truth-file",
            str(work / "truth.tum"), "--config", str(sim_config(opts, work / "sim.toml").resolve())]  # fmt: skip
     link = ["link", "--drone", address, "--navdata-mode", "full"]
@@ -307,9 +307,11 @@ def stack_specs(opts: SoakOptions, address: str, work: Path) -> list[ServiceSpec
         sim += ["--oracle-vision", "--no-video"]
         link += ["--no-video"]
     specs = [ServiceSpec("sim", dronestab_argv(*sim)), ServiceSpec("link", dronestab_argv(*link))]
-    if opts.mode == "vision":
-        specs.append(ServiceSpec("vision", dronestab_argv("vision")))
-    specs += [ServiceSpec("fusion", dronestab_argv("fusion")), ServiceSpec("control", dronestab_argv("control"))]
+    if opts.mode == "vision":  # as `up`: a successor resumes the map's checkpoint, from a warm spare
+        vision = dronestab_argv("vision", "--resume-file", str(work / "vision-map.npz"))
+        specs.append(ServiceSpec("vision", vision, standby=True))
+    for name in ("fusion", "control"):
+        specs.append(ServiceSpec(name, dronestab_argv(name, "--resume-file", str(work / f"{name}-resume.json"))))
     return specs
 
 

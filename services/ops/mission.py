@@ -201,11 +201,13 @@ def run_mission(bus: Any, opts: MissionOptions, out: TextIO) -> MissionResult:
         if first is None:
             raise _Step("no navdata from the drone")
         say(f"navdata flowing: battery {first.battery_pct:.0f} %")
-        alive = bus.alive_services(timeout_s=1.0)
+        alive = bus.alive_services(timeout_s=1.0, expect={"sim", "vision"})  # asks again while one is missing
         truth_q = bus.subscribe_fifo("sim/truth", SimTruth, maxlen=400_000) if "sim" in alive else None
         request("takeoff", 15.0)
         flying = True
         time.sleep(CLIMB_S)
+        if "vision" not in alive:  # a partial answer, or a vision still starting, must not skip the init
+            alive |= bus.alive_services(timeout_s=1.0, expect={"vision"})
         if "vision" in alive:
             check(init_map(bus, record))  # a refused initialisation is reported and retried
         check(hold_here(bus, record))

@@ -102,6 +102,11 @@ def test_rss_of_a_process_tree() -> None:
 def test_the_stack_is_up_s_services(tmp_path: Path) -> None:
     vision = stack_specs(SoakOptions(mode="vision", minutes=30), "127.0.0.9", tmp_path)
     assert [s.name for s in vision] == ["sim", "link", "vision", "fusion", "control"]
+    # As under `up`: a killed service's successor resumes (the map checkpoint from a warm spare, fusion, control).
+    resume = {s.name: s.argv[s.argv.index("--resume-file") + 1] for s in vision if "--resume-file" in s.argv}
+    assert resume == {"vision": str(tmp_path / "vision-map.npz"), "fusion": str(tmp_path / "fusion-resume.json"),
+                      "control": str(tmp_path / "control-resume.json")}  # fmt: skip
+    assert [s.name for s in vision if s.standby] == ["vision"]
     # The simulated battery lasts the run (the real one's 12 min would land the drone 10 minutes in).
     cfg = Path(vision[0].argv[vision[0].argv.index("--config") + 1])
     assert "flight_endurance_s = 3360.0" in cfg.read_text()
