@@ -26,6 +26,11 @@
    when the wheel cannot be imported.
 
 Timings are noisy on a shared 2-core machine: medians and p99 of every frame, baselines measured in the same run.
+The machine's speed changes by 1.5-2x with its load (the same code measured 7.2 and 11.2 ms in one session), so each
+tracker line also gives its median as a multiple of its own pyramid + FAST stage's (`track_over_pyramid_fast`: the
+same frames at the same moment, and that stage's work does not depend on the tracker's logic; those two session-2
+runs: 9.1x and 9.4x), and the result records the load average at the start and the end. Under a load above the two
+cores preemption still inflates the multiple (9.8-19x at load 8): compare runs at a low load.
 """
 
 from __future__ import annotations
@@ -37,6 +42,7 @@ import hashlib
 import inspect
 import json
 import math
+import os
 import shutil
 import subprocess
 import sys
@@ -237,6 +243,13 @@ def truth_map(seq: dict[str, Any], config: TrackerConfig, half_window_px: int = 
     return synthetic.truth_map(kf, seq["inv_depth0"], half_window_px)
 
 
+def over_pyramid_fast(stages_ms: dict[str, float]) -> float:
+    """Median tracker time per frame as a multiple of its own pyramid + FAST stage's median (stage medians [ms]):
+    a figure far less sensitive than the milliseconds to the machine's speed at the time (module docstring)."""
+    pf = stages_ms.get("pyramid_fast", 0.0)
+    return stages_ms["total"] / pf if pf > 0 else math.nan
+
+
 def run_truth_map(seq: dict[str, Any], spec: SequenceSpec, config: TrackerConfig) -> dict[str, Any]:
     """The tracker alone on every frame after frame 0 against `truth_map` (world frame: no alignment needed)."""
     from services.vision.tracker import Tracker
@@ -268,6 +281,7 @@ def run_truth_map(seq: dict[str, Any], spec: SequenceSpec, config: TrackerConfig
                            "tracked_fraction": sum(q != "lost" for q in quality) / n,
                            "good_fraction": sum(q == "good" for q in quality) / n,
                            "found_median": float(np.median(found))}  # fmt: skip
+    out["track_over_pyramid_fast"] = over_pyramid_fast(out["stages_ms"])
     if len(est) >= 3:
         out["accuracy"] = pose_errors(np.array(est), np.array(true))
     return out
@@ -394,6 +408,7 @@ def run_pipeline(seq: dict[str, Any], spec: SequenceSpec, config: TrackerConfig 
     out_["on_frame_ms"] = stats(frames)
     out_["track_cpu_ms"] = stats(cpu)
     out_["stages_ms"] = {name: float(np.median(v)) for name, v in stages.items()}
+    out_["track_over_pyramid_fast"] = over_pyramid_fast(out_["stages_ms"])
     out_["tracked_fraction"] = sum(q != "lost" for q in quality) / n
     out_["good_fraction"] = sum(q == "good" for q in quality) / n
     out_["lost_frames"] = sum(q == "lost" for q in quality)
@@ -557,6 +572,7 @@ def run(
     cfg = config or TrackerConfig()
     result: dict[str, Any] = {
         **result_header("vision", quick),
+        "load_avg_start": list(os.getloadavg()),  # 1, 5, 15 min (module docstring: the machine's speed varies)
         "targets": TARGETS,
         "mapper_in_process": "synchronous: keyframe candidates and one idle step (global BA) between two frames",
     }
@@ -582,6 +598,7 @@ def run(
             e = traj[1][:, :3, 3] - (s * traj[0][:, :3, 3] @ R.T + t)
             result["peer"]["ours_ate_cm"] = 100 * float(np.sqrt(np.mean(np.sum(e**2, axis=1))))
     result["elapsed_s"] = time.monotonic() - t_start
+    result["load_avg_end"] = list(os.getloadavg())
     if out_json is not None:
         out_json.parent.mkdir(parents=True, exist_ok=True)
         out_json.write_text(json.dumps(result, indent=2, default=float) + "\n")
@@ -602,8 +619,11 @@ def format_table(r: dict[str, Any]) -> str:
         f"dronestab vision bench  {r['date']}  {'quick' if r['quick'] else 'full'} run, {r['elapsed_s']:.1f} s",
         f"sequence: {sq['scene']} {sq['width']}x{sq['height']} @ {sq['fps']:.0f} Hz, {sq['frames']} frames "
         f"({sq['motion_blur_frames']} motion-blurred){' (cached)' if sq['cached'] else ''}",
-        "",
     ]
+    if "load_avg_start" in r:
+        lines.append(f"load average (1 min) {r['load_avg_start'][0]:.2f} at the start, "
+                     f"{r.get('load_avg_end', [math.nan])[0]:.2f} at the end")  # fmt: skip
+    lines.append("")
     init = p.get("init", {})
     lines.append(f"1. initialisation: {'ok' if init.get('ok') else 'FAILED'} at frame {init.get('frame')}: "
                  f"{init.get('message', '')}")  # fmt: skip
@@ -620,7 +640,7 @@ def format_table(r: dict[str, Any]) -> str:
         f"{_ok(tm['median'], tg['track_median_ms'])}",
         f"   p99    {tm['p99']:6.2f}   target <= {tg['track_p99_ms']:.0f}   {_ok(tm['p99'], tg['track_p99_ms'])}",
         f"   p90 {tm['p90']:.2f}, max {tm['max']:.2f}; thread CPU median {cpu['median']:.2f}; on_frame() median "
-        f"{p['on_frame_ms']['median']:.2f}",
+        f"{p['on_frame_ms']['median']:.2f}; {p.get('track_over_pyramid_fast', math.nan):.1f}x its pyramid + FAST",
         "   stages (median ms): " + ", ".join(f"{k} {v:.2f}" for k, v in p["stages_ms"].items() if k != "total"),
         "",
         f"3. tracking: {100 * p['tracked_fraction']:.1f} % tracked ({100 * p['good_fraction']:.1f} % good), "
@@ -658,7 +678,8 @@ def format_table(r: dict[str, Any]) -> str:
             f"   median {tt['median']:6.2f} {_ok(tt['median'], tg['track_median_ms'])}, p99 {tt['p99']:6.2f} "
             f"{_ok(tt['p99'], tg['track_p99_ms'])}, CPU median {tmap['track_cpu_ms']['median']:.2f}; "
             f"{100 * tmap['tracked_fraction']:.1f} % tracked, {100 * tmap['good_fraction']:.1f} % good, "
-            f"{tmap['found_median']:.0f} found per frame",
+            f"{tmap['found_median']:.0f} found per frame; {tmap.get('track_over_pyramid_fast', math.nan):.1f}x its "
+            "pyramid + FAST",
             "   stages (median ms): " + ", ".join(f"{k} {v:.2f}" for k, v in tmap["stages_ms"].items() if k != "total"),
         ]
         if ta:

@@ -35,6 +35,10 @@ def test_tiny_vision_bench_writes_every_figure(tmp_path) -> None:
     assert acc["scale_error"] < 0.1 and acc["rotation_max_deg"] < 2.0
     t = data["truth_map"]
     assert t["map_points"] >= 300 and t["tracked_fraction"] > 0.9 and t["accuracy"]["position_rms_mm"] < 10.0
+    for line in (p, t):  # the load-independent figure: the median over the same frames' pyramid + FAST stage
+        ratio = line["stages_ms"]["total"] / line["stages_ms"]["pyramid_fast"]
+        assert line["track_over_pyramid_fast"] == ratio and ratio > 1.0
+    assert len(data["load_avg_start"]) == 3 and len(data["load_avg_end"]) == 3
     assert _finite_positive(data["baselines"]["pyramid_fast_ms"]["median"])
     for name in ("local", "global"):
         ba = data["bundle"][name]
@@ -42,6 +46,7 @@ def test_tiny_vision_bench_writes_every_figure(tmp_path) -> None:
     assert "peer" not in data
     table = vision.format_table(r)
     assert "tracker" in table and "bundle adjustment" in table
+    assert "load average" in table and table.count("x its pyramid + FAST") == 2
 
 
 def test_trajectory_is_the_paper_init_then_a_hover() -> None:
