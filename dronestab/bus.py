@@ -5,6 +5,14 @@ Defaults keep every session on loopback: multicast and gossip scouting off, expl
 liveliness token vanishes within about a second. `--mode`, `--connect`, `--listen` and `--zenoh-config FILE.json5`
 override them.
 
+A router gives up on a session whose queue has had no room for `ROUTER_BLOCK_WAIT_BEFORE_CLOSE_US` while a lossless
+(CongestionControl.BLOCK) message for it waits, and closes it (zenoh's default waits 5 s). A subscriber that stops
+reading (SIGSTOP, a hung process) fills that queue; the lossless message waiting there then holds up the small ones for
+the same session (its navdata, say) and with them the router's forwarding from the sessions that send them, to every
+subscriber: measured, navdata reached nobody for 1.6-1.8 s of a 3 s stop
+(tests/integration/test_bus_stopped_subscriber.py). The lease ends such a session too, but only after `lease_ms`; a
+healthy subscriber on loopback is never the megabytes behind (socket buffers, then the queue) it takes to get there.
+
 Why services default to *client* mode and not peer mode: with zenoh 1.10, peers attached to a router exchange no
 data once gossip scouting is off (measured here: a peer's put never reached another peer through the router, while
 clients of the same router got it at once). Peer mode stays available (`--mode peer`) for direct peer links with
@@ -49,6 +57,7 @@ M = TypeVar("M", bound=Message)
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
 REQUEST_RETRY_S = 0.05  # [s] pause before asking again when no queryable answered
 OPEN_TRY_MS = 500  # [ms] one attempt to reach the router when opening a client session
+ROUTER_BLOCK_WAIT_BEFORE_CLOSE_US = 200_000  # [µs] router: longest wait for room for a lossless message to a session
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream)/.+$")
 
 
@@ -105,6 +114,9 @@ def make_config(opts: BusOptions) -> zenoh.Config:
     conf.insert_json5("connect/exit_on_failure", json.dumps({"router": False, "peer": False, "client": False}))
     conf.insert_json5("connect/timeout_ms", json.dumps({"router": -1, "peer": -1, "client": -1}))
     conf.insert_json5("timestamping/enabled", json.dumps({"router": False, "peer": False, "client": False}))
+    if opts.mode == "router":  # a stopped subscriber of a lossless key must not stall the bus (module docstring)
+        conf.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close",
+                          str(ROUTER_BLOCK_WAIT_BEFORE_CLOSE_US))  # fmt: skip
     if opts.secure_dir is not None and opts.identity is not None:
         _make_secure(conf, opts)
     return conf
