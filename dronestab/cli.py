@@ -429,6 +429,10 @@ def cmd_vision(args: argparse.Namespace) -> int:
     tracker = _deployment(args).tracker
     if args.standby and not _standby_until_go():
         return 0
+    from dronestab.priority import lower_priority
+
+    for line in lower_priority(tracker.process_nice):  # before the bus's threads and the mapper (they inherit it)
+        print(f"vision: {line}", file=sys.stderr, flush=True)
     stop = _stop_event()
     with Bus.open(opts, args.drone_id, SERVICE_NAME) as bus:  # type: ignore[arg-type]
         return run_vision(bus, duration_s=args.duration, stop=stop, mapper_argv=mapper, camera=camera,

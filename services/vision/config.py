@@ -156,6 +156,11 @@ class TrackerConfig:
     relocalise_coarse_radius_px: float = tunable(60.0, "level-0 px", 1.0, 400.0)
     thumbnail_level: int = tunable(3, "level", 0, 5)  # the relocaliser's small blurry image is this pyramid level
     thumbnail_blur_sigma_px: float = tunable(2.5, "thumbnail px", 0.0, 20.0)  # Gaussian blur of it
+    # --- the process ------------------------------------------------------------------------------------------------
+    # [nice steps] vision (the tracker, and the mapper it starts) runs this far below the priority it was started
+    # with, so that the control path (link, fusion, control) is scheduled first on a loaded machine
+    # (dronestab/priority.py: starved, the link's navdata reached fusion up to 1 s late); 0: unchanged.
+    process_nice: int = tunable(5, "nice steps", 0, 19)
 
     def __post_init__(self) -> None:
         check_tunables(self, ValueError)  # the static ranges beside each field; the rules between fields follow
