@@ -141,11 +141,16 @@ class FusionConfig:
         "carry a horizontal disturbance acceleration (Gauss-Markov) in the state: improves the prediction",
     )
     disturbance_sigma_m_s2: float = _p(
-        0.04,
+        0.08,
         "m/s²",
         0.001,
         5.0,
-        "[anchor] σ_d 0.05; [tuned] NEES",
+        "[anchor] σ_d 0.05; [tuned] NEES at 0.04 (still ≥ 94 % in the band at 0.08-0.16, test_fusion_sim); [tuned] "
+        "2026-12 in-process hold (oracle, 10 seeds, wind walk 0.3): house-frontage (gusts 0.15 + turbulence 0.1 m/s² "
+        "RMS, which 0.04 under-states) rms over the last 12 s 0.049 m at 0.04, 0.048 at 0.08, 0.046 at 0.16 (error "
+        "after, median 0.034 / 0.033 / 0.033, mean 0.039 / 0.037 / 0.035); college-room 0.027 at all three (error "
+        "after at 0.08: -1..+2 mm per seed); above 0.08 the wind's drag is shrunk short of its cancelling tilt "
+        "(control's disturbance_ff_shrink_sigmas) and d takes over the wind states' part (test_fusion_wind)",
         "RMS of the disturbance acceleration (turbulence, gusts; the steady wind and trim: the wind states) per axis",
     )
     disturbance_correlation_s: float = _p(
@@ -312,6 +317,29 @@ class FusionConfig:
     vision_poor_variance_factor: float = _p(
         4.0, "-", 1.0, 1e6, "[estimate]", "quality 'poor' poses are fused with their covariance × this"
     )
+    vision_noise_adapt: bool = _flag(
+        True,
+        (True, False),
+        "[measured] gymnasium holds: position NEES 11–48 against 3 (vision_noise.py)",
+        "scale the visual position noise by α ≥ 1 so the recent horizontal innovations' NIS match χ²(2)",
+    )
+    vision_noise_window: int = _p(
+        90, "poses", 10, 10000, "[estimate] 3 s at 30 Hz", "vision noise scale: recent poses whose NIS it matches"
+    )
+    vision_noise_min_poses: int = _p(
+        30, "poses", 5, 10000, "[estimate] 1 s at 30 Hz", "vision noise scale: poses needed before it moves from 1"
+    )
+    vision_noise_quantile: float = _p(
+        0.9,
+        "-",
+        0.05,
+        0.99,
+        "[measured] replayed gymnasium holds, estimate RMS at 0.5 / 0.75 / 0.9: 18.5 / 17.9 / 16.1 mm (seed 0)",
+        "vision noise scale: this quantile of the recent NIS is matched to χ²(2)'s (heavy-tailed tracker errors)",
+    )
+    vision_noise_scale_max: float = _p(
+        100.0, "-", 1.0, 1e6, "[estimate] σ × 10", "vision noise scale: largest α (variance factor)"
+    )
     gate_chi2: float = _p(
         CHI2_99_6DOF, "-", 1.0, 1000.0, "[stats] χ² 99 %, 6 dof", "Mahalanobis gate on the 6-dof pose innovation"
     )
@@ -328,6 +356,25 @@ class FusionConfig:
         1000,
         "[estimate] two 1 % outliers in a row: 1e-4",
         "while tracking, this many consecutive out-of-gate poses that agree inflate the covariance and are fused",
+    )
+    vision_inflate_max_m: float = _p(
+        1.0,
+        "m",
+        0.05,
+        100.0,
+        "[measured] in-process hold after the 20 cm push: innovations 0.003-0.083 m when inflating (house-frontage "
+        "and college-room, 5 seeds); a hand push moves ≲ 0.5 m before vision sees it",
+        "a position innovation longer than this is never inflated into (a broken map, not a push): it stays rejected "
+        "until the re-base (vision_reset_frames)",
+    )
+    vision_inflate_max_speed_m_s: float = _p(
+        3.0,
+        "m/s",
+        0.1,
+        100.0,
+        "[measured] as above: velocity σ after an inflation 0.02-2.3 m/s; [estimate] the AR.Drone flies ≲ 5 m/s",
+        "an inflation raises a velocity σ to at most this (2·e/T over two frames of a metre-long innovation would "
+        "be 30 m/s, whose variance the prediction turns into metres of position σ)",
     )
     reacquire_inflated: bool = _flag(
         True,
@@ -463,6 +510,8 @@ class FusionConfig:
             raise FusionConfigError("fusion.scale_interval_max_s < scale_interval_min_s")
         if self.buffer_length_s < 2.0 * self.vision_delay_nominal_s:
             raise FusionConfigError("fusion.buffer_length_s must be at least twice vision_delay_nominal_s")
+        if self.vision_noise_min_poses > self.vision_noise_window:
+            raise FusionConfigError("fusion.vision_noise_min_poses > vision_noise_window: the scale would never move")
 
     # --- files ------------------------------------------------------------------------------------------------
     @classmethod

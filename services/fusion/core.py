@@ -331,6 +331,7 @@ class FusionCore:
             "vision_age_ms": Ages.median(self.ages.vision_ms),
             "map_scale": L.scale,
             "scale_pairs": len(self.scale.pairs),
+            "vision_noise_scale": round(L.vision_noise_scale, 2),
             "map_refused": self.consistency.reason,
             "resumed": L.resumed,
         }

@@ -26,7 +26,9 @@ Measurements (all at their sample time):
     the floor state is re-based so the altitude agrees and the position does not move.
 - vision (`process_vision`): the camera pose in the map → the body pose in the world through the map alignment
   (scale s, yaw α, offset o: p_world = s·Rz(α)·p_map + o) and the camera mount. z = (x, y, z, φ, θ, ψ), the 6x6
-  covariance carried through the same Jacobian. Mahalanobis-gated (χ² 99 %, 6 dof).
+  covariance carried through the same Jacobian, its position block × α ≥ 1 (`vision_noise_adapt`: α matches the
+  recent innovations, vision_noise.py; the tracker's own σ is 2–4× too small in far scenes). Mahalanobis-gated
+  (χ² 99 %, 6 dof).
   - the first map ever: the world *is* the map: the pose is re-based on the first pose (reset_counter + 1).
   - a later map (the vision's reset_counter changed): the new map is aligned onto the current estimate (no jump),
     then re-acquired like a lost track.
@@ -48,6 +50,7 @@ import numpy as np
 
 from dronestab.rotations import rot_z, rotation_world_body, wrap_angle
 from services.fusion import model as m
+from services.fusion import vision_noise
 from services.fusion.config import FusionConfig
 from services.fusion.model import Array, Command, ModelParams, ProcessNoise
 from services.fusion.resume import FusionNote
@@ -126,6 +129,8 @@ class Logic:
     align_yaw: float = 0.0  # [rad] α: map → world yaw
     align_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)  # [m] o
     counters: Counters = field(default_factory=Counters)
+    vision_noise_scale: float = 1.0  # α: the visual position variance × this (vision_noise.py)
+    vision_noise_terms: tuple[vision_noise.NisTerm, ...] = ()  # the recent poses' NIS terms it is matched to
 
     def copy(self) -> Logic:
         # __dict__ copies (no slots): ~1 µs, against ~13 µs for copy.copy; a snapshot is taken after every sample.
@@ -524,7 +529,7 @@ class FusionFilter:
         for i, f in enumerate(floors):
             if R[i, i] < f:
                 R[i, i] = f
-        return z, R
+        return z, vision_noise.scale_position(R, self.logic.vision_noise_scale)
 
     def camera_in_map(self) -> tuple[Array, Array] | None:
         """(T_map_cam 4x4, v_map_cam 3): the filtered state seen from the visual map it is aligned to — the inverse
@@ -578,6 +583,8 @@ class FusionFilter:
         S_inv = cast(Array, np.linalg.inv(S))
         d2 = float(y @ S_inv @ y)
         self.last_innovation["vision_d2"] = d2
+        if cfg.vision_noise_adapt and L.tracking and s.quality == "good":
+            self._adapt_vision_noise(y, S, R)
         inside = d2 <= cfg.gate_chi2
         if inside:
             L.rejected = 0
@@ -620,6 +627,23 @@ class FusionFilter:
         if L.rejected >= cfg.vision_reset_frames:
             self._rebase_on_vision(z, R, frame_change=False)
 
+    def _adapt_vision_noise(self, y: Array, S: Array, R: Array) -> None:
+        """Feed this pose's horizontal innovation to the noise scale α (vision_noise.py) for the next poses: A = the
+        prediction's part of S, B = R at α = 1."""
+        cfg = self.cfg
+        L = self.logic
+        B = R[:2, :2] / L.vision_noise_scale
+        term = vision_noise.nis_term(y[:2], S[:2, :2] - R[:2, :2], B)
+        L.vision_noise_terms, L.vision_noise_scale = vision_noise.update(
+            L.vision_noise_terms,
+            term,
+            L.vision_noise_scale,
+            cfg.vision_noise_window,
+            cfg.vision_noise_min_poses,
+            cfg.vision_noise_scale_max,
+            cfg.vision_noise_quantile,
+        )
+
     def _inflate_on_consistent_rejections(
         self, s: VisionSample, z: Array, R: Array, y: Array
     ) -> tuple[Array, Array, Array] | None:
@@ -627,9 +651,11 @@ class FusionFilter:
         agree with each other are not outliers: the model missed a force (a hand push, a collision) that navdata's
         noisy speed cannot show at once. Instead of dropping them until vision is declared lost and the pose is
         re-based ~0.6 s later, the position covariance grows by the innovation's excess and the velocity covariance
-        by the speed that would have built it up since the last fused pose (2·e/T: constant acceleration from rest),
-        and the pose is fused through the normal update. (y, S⁻¹, PHt) of the inflated update, or None: keep
-        rejecting (a lone outlier, or innovations that disagree)."""
+        by the speed that would have built it up since the last fused pose (2·e/T: constant acceleration from rest;
+        a σ of at most `vision_inflate_max_speed_m_s`), and the pose is fused through the normal update. An innovation
+        longer than `vision_inflate_max_m` is never inflated into (a broken map: it waits for the re-base).
+        (y, S⁻¹, PHt) of the inflated update, or None: keep rejecting (a lone outlier, or innovations that
+        disagree)."""
         cfg = self.cfg
         L = self.logic
         e = (float(y[0]), float(y[1]), float(y[2]))
@@ -637,16 +663,19 @@ class FusionFilter:
         L.rejected_innovation = e
         if L.rejected < cfg.vision_inflate_frames or prev is None:
             return None
+        if math.hypot(*e) > cfg.vision_inflate_max_m:  # a broken map or a wrong scale, not a push: keep rejecting
+            return None
         sigma = math.sqrt(float(R[0, 0] + R[1, 1] + R[2, 2]))
         if math.dist(e, prev) > max(0.5 * math.hypot(*e), 3.0 * sigma):
             return None
         P = self.P
         T = max((s.t_ns - L.last_vision_fused_ns) * 1e-9, 1.0 / 30.0)
+        v_max2 = cfg.vision_inflate_max_speed_m_s**2
         for i, (ip, iv) in enumerate(((m.PX, m.VX), (m.PY, m.VY), (m.PZ, m.VZ))):
             excess = e[i] * e[i] - (P[ip, ip] + R[i, i])
             if excess > 0.0:
                 P[ip, ip] += excess
-                P[iv, iv] += excess * (2.0 / T) ** 2
+                P[iv, iv] = max(P[iv, iv], min(P[iv, iv] + excess * (2.0 / T) ** 2, v_max2))
         y2, S, PHt = self._innovation(z, self.x[_VISION_IDX], _VISION_H, R, (5,))
         S_inv = cast(Array, np.linalg.inv(S))
         if float(y2 @ S_inv @ y2) > cfg.gate_chi2:  # not the position (e.g. the attitude disagrees): keep rejecting

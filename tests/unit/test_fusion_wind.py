@@ -149,9 +149,10 @@ def test_the_external_force_follows_a_gust_within_a_second() -> None:
     """House-frontage's gusts (0.15 m/s² RMS, τ 2 s) are cancelled by control's feed-forward only as fast as fusion
     sees them: the wind's random walk (wind_process_noise_m_s_sqrt_s) sets that. At the former 0.1 m/s/√s the
     estimate took over a second (in the in-process hold it lagged the sim's gusts by ~0.5 s and the hold sat 6 cm
-    from its point, against 3.4 cm at 0.3)."""
+    from its point, against 3.4 cm at 0.3). The comparison keeps the disturbance's σ at its former 0.04 m/s²: the
+    default's larger σ_d (0.08) follows part of a gust through the disturbance state too."""
     cfg = FusionConfig()
     rise = _gust_rise_s(cfg)
     assert rise < 0.7, rise
-    slow = _gust_rise_s(dataclasses.replace(cfg, wind_process_noise_m_s_sqrt_s=0.1))
+    slow = _gust_rise_s(dataclasses.replace(cfg, wind_process_noise_m_s_sqrt_s=0.1, disturbance_sigma_m_s2=0.04))
     assert slow > 1.0 and rise < 0.65 * slow, (rise, slow)
