@@ -50,6 +50,9 @@ class OpsRequest(Message, frozen=True, kw_only=True):
     )
     rate_hz: Annotated[float | None, doc("[1/s] garbage datagrams or chunks per second (simulator)")] = None
     battery_pct: Annotated[float | None, doc("[%] battery charge to set (simulator fault 'battery')")] = None
+    restart: Annotated[
+        bool, doc("keyframe: drop an unfinished map initialisation and take its first keyframe again")
+    ] = False
     timeout_s: Annotated[float, doc("[s] how long the service may take before replying with an error")] = 10.0
     requester: Annotated[str, doc("who asks (cli, teleop, supervisor)")] = ""
 

@@ -11,8 +11,9 @@ a clock, a socket or the bus. A behaviour looks at the fused state and the time 
 Behaviours: `Hold` (here or a target; never ends), `Settle` (hold until still), `Goto` (straight line, trapezoidal
 speed profile, arrival tolerance), `BaselineMove` (a goto to the right of where it starts), `HoverFor`, `Land`
 (asks the link's ops/land and hovers until it confirms), `RequestKeyframe` (holds while asking the vision
-service's ops/keyframe; fails with a clear message when nobody answers). `init_program` chains the paper's map
-initialisation: hold, keyframe, 10 cm to the right on navdata-only state, hold, keyframe.
+service's ops/keyframe; fails with a clear message when nobody answers), `CheckBaseline` (the init move the filter
+measured against the commanded one: flies it again, or fails with the reason). `init_program` chains the paper's map
+initialisation: hold, keyframe, 10 cm to the right (and 15 cm up) on navdata-only state, hold, check, keyframe.
 
 Requests to other services go through an `OpsPort` (the service submits them to a worker thread, tests hand in
 ready futures): a behaviour never blocks the control loop.
@@ -20,6 +21,7 @@ ready futures): a behaviour never blocks the control loop.
 
 from __future__ import annotations
 
+import logging
 import math
 from collections import deque
 from concurrent.futures import Future
@@ -30,6 +32,8 @@ from schemas.fusion_state import FusionState
 from schemas.geometry import StateVector
 from schemas.ops import OpsReply
 from services.control.config import GotoConfig, InitConfig, LandConfig
+
+log = logging.getLogger(__name__)
 
 NS_PER_S = 1_000_000_000
 REPLY_GRACE_S = 1.0  # [s] a request's reply may come this much after its own timeout before we give up on it
@@ -136,7 +140,7 @@ Step = Fly | Hover | Done
 class OpsPort(Protocol):
     """Asks another service (ops/<verb>) without blocking: the reply arrives in the future."""
 
-    def submit(self, verb: str, timeout_s: float) -> Future[OpsReply]: ...
+    def submit(self, verb: str, timeout_s: float, restart: bool = False) -> Future[OpsReply]: ...
 
 
 def _reply_of(fut: Future[OpsReply], verb: str) -> OpsReply:
@@ -378,10 +382,12 @@ class Goto(Behaviour):
 
 
 class BaselineMove(Goto):
-    """Move `right_m` to the right of where it starts (body −y at the starting yaw) and `up_m` up, same yaw. With
-    `max_extra_s` it is done (ok) at the latest that long after its reference reached the goal, arrived or not: the
-    map initialisation measures the move the filter saw, it needs no exact goal, and a long wait lets the
-    navdata-only displacement drift."""
+    """Move `right_m` to the right of where it starts (body −y at the starting yaw) and `up_m` up, same yaw (or to
+    `goal`, a re-flight's). With `max_extra_s` it is done (ok) at the latest that long after its reference reached the
+    goal, arrived or not: the map initialisation measures the move the filter saw, it needs no exact goal, and a long
+    wait lets the navdata-only displacement drift. `origin` (the filtered position at its start, where keyframe 1 was
+    taken) and `commanded` (the move, world frame) are for `CheckBaseline`, which also carries `origin` through a
+    fusion reset."""
 
     def __init__(
         self,
@@ -393,13 +399,29 @@ class BaselineMove(Goto):
         mode: str,
         up_m: float = 0.0,
         max_extra_s: float | None = None,
+        goal: Target | None = None,
     ) -> None:
-        super().__init__(None, cfg, speed_m_s=speed_m_s, uses_vision=uses_vision, mode=mode)
+        super().__init__(goal, cfg, speed_m_s=speed_m_s, uses_vision=uses_vision, mode=mode)
         self.right_m = right_m
         self.up_m = up_m
         self.max_extra_s = max_extra_s
+        self.origin: Target | None = None  # the filtered position at its start (keyframe 1's), for CheckBaseline
+        self.commanded: tuple[float, float, float] = (0.0, 0.0, 0.0)  # [m] world frame: the move it was told to fly
+
+    def start(self, state: FusionState | None, now_ns: int) -> None:
+        super().start(state, now_ns)
+        if state is not None:
+            self._mark(state)
+
+    def _mark(self, state: FusionState) -> None:
+        s = state.state
+        self.origin = Target(x=s.x, y=s.y, z=s.z, yaw=s.yaw)
+        yaw = wrap_angle(state.predicted.yaw)
+        self.commanded = (self.right_m * math.sin(yaw), -self.right_m * math.cos(yaw), self.up_m)
 
     def update(self, state: FusionState, now_ns: int) -> Step:
+        if self.origin is None:
+            self._mark(state)
         step = super().update(state, now_ns)
         if self.max_extra_s is None or isinstance(step, Done) or self._start is None:
             return step
@@ -497,19 +519,23 @@ class Land(Behaviour):
 
 class RequestKeyframe(Hold):
     """Hold where it starts while asking the vision service for a keyframe (ops/keyframe); fails clearly when the
-    request is refused or unanswered within `timeout_s` (the port's reply, or our own deadline a little later)."""
+    request is refused or unanswered within `timeout_s` (the port's reply, or our own deadline a little later).
+    The first keyframe of an initialisation is asked with `restart`: an earlier manoeuvre that failed after its first
+    keyframe (e.g. CheckBaseline's final refusal) left the vision service waiting for a second one, and this new first
+    keyframe must not be taken as that second."""
 
     def __init__(self, port: OpsPort, timeout_s: float, label: str, *, uses_vision: bool, mode: str) -> None:
         super().__init__(None, uses_vision=uses_vision, mode=mode)
         self.port = port
         self.timeout_s = timeout_s
         self.label = label
+        self.restart = label == "first"
         self._pending: Future[OpsReply] | None = None
         self._deadline_ns = 0
 
     def start(self, state: FusionState | None, now_ns: int) -> None:
         super().start(state, now_ns)
-        self._pending = self.port.submit("keyframe", self.timeout_s)
+        self._pending = self.port.submit("keyframe", self.timeout_s, restart=self.restart)
         self._deadline_ns = now_ns + int((self.timeout_s + REPLY_GRACE_S) * NS_PER_S)
 
     def _failed(self, why: str) -> Done:
@@ -533,22 +559,157 @@ class RequestKeyframe(Hold):
         return super().update(state, now_ns)
 
 
+MIN_CHECKED_CLIMB_M = 0.02  # [m] a commanded climb at least this large must be measured going the commanded way
+BASELINE_CHECK_REASON = "the baseline move disagrees with the command"  # services/ops/mission.py retries on it
+
+
+def _cm(v: tuple[float, float, float]) -> str:
+    return f"({v[0] * 100:+.1f}, {v[1] * 100:+.1f}, {v[2] * 100:+.1f}) cm"
+
+
+def baseline_disagreement(
+    measured: tuple[float, float, float], commanded: tuple[float, float, float], init: InitConfig
+) -> str:
+    """Why the init move the filter measured (its displacement since keyframe 1, world frame [m]) disagrees with the
+    `commanded` one — a climb measured the wrong way or too small, a displacement too short, too long or too far off
+    the commanded direction (InitConfig.baseline_check_*) — or '' when it agrees."""
+    what = f"measured {_cm(measured)}, commanded {_cm(commanded)}"
+    cz, mz = commanded[2], measured[2]
+    if abs(cz) >= MIN_CHECKED_CLIMB_M:
+        need = init.baseline_check_min_climb_fraction * abs(cz)
+        if mz * math.copysign(1.0, cz) < need:
+            went = f"{abs(mz) * 100:.1f} cm {'down' if mz < 0.0 else 'up'}"
+            told = f"{abs(cz) * 100:.1f} cm {'up' if cz > 0.0 else 'down'}"
+            return (
+                f"{BASELINE_CHECK_REASON}: it went {went} where {told} was commanded (at least {need * 100:.1f} cm "
+                f"that way needed: the altimeter fixes the map's scale from this climb) ({what})"
+            )
+    c_len = math.sqrt(sum(c * c for c in commanded))
+    m_len = math.sqrt(sum(m * m for m in measured))
+    if c_len <= 0.0:
+        return ""
+    lo, hi = init.baseline_check_length_ratio_min, init.baseline_check_length_ratio_max
+    if not lo * c_len <= m_len <= hi * c_len:
+        return (
+            f"{BASELINE_CHECK_REASON}: it measured {m_len * 100:.1f} cm where {c_len * 100:.1f} cm was commanded "
+            f"(allowed {lo:.2f}-{hi:.2f} x) ({what})"
+        )
+    cos = sum(m * c for m, c in zip(measured, commanded, strict=True)) / (m_len * c_len)
+    angle = math.acos(max(-1.0, min(1.0, cos)))
+    if angle > init.baseline_check_max_angle_rad:
+        return (
+            f"{BASELINE_CHECK_REASON}: its direction is {math.degrees(angle):.0f} deg off the commanded one "
+            f"(> {math.degrees(init.baseline_check_max_angle_rad):.0f} deg) ({what})"
+        )
+    return ""
+
+
+class CheckBaseline(Behaviour):
+    """Before the second keyframe: the filter's displacement since `move` started (keyframe 1) must agree with the
+    commanded move (`baseline_disagreement`). It does: done. It does not: fly again towards the commanded goal from
+    `move.origin` (a `BaselineMove` to that goal, waiting up to `settle_max_s` for the arrival, then a `Settle`) and
+    check again, at most `InitConfig.baseline_check_reflights` times; then fail with the reason (the rest of the
+    program, the second keyframe, is dropped). Keyframe 1 stays taken throughout: the vision service waits for the
+    second."""
+
+    mode = "init"
+    uses_vision = False
+
+    def __init__(self, move: BaselineMove, init: InitConfig, goto: GotoConfig) -> None:
+        self.move = move
+        self.init = init
+        self.goto = goto
+        self.reflights = 0
+        self.reasons: list[str] = []  # every disagreement seen, in order
+        self._sub: deque[Behaviour] = deque()  # the running re-flight: BaselineMove, then Settle
+        self._sub_started = False
+
+    def target(self) -> Target | None:
+        if self._sub:
+            return self._sub[0].target()
+        return self.move.goal
+
+    def on_reset(self, jump: FrameJump) -> None:
+        # The move has left the queue by now (it runs before this): its origin is carried here, once.
+        if self.move.origin is not None:
+            self.move.origin = self.move.origin.moved(jump)
+        for b in self._sub:
+            b.on_reset(jump)
+
+    def on_resume(self, state: FusionState, now_ns: int) -> None:
+        if self._sub and self._sub_started:
+            self._sub[0].on_resume(state, now_ns)
+
+    def _goal(self) -> Target:
+        o = self.move.origin
+        assert o is not None
+        c = self.move.commanded
+        return Target(x=o.x + c[0], y=o.y + c[1], z=o.z + c[2], yaw=o.yaw)
+
+    def update(self, state: FusionState, now_ns: int) -> Step:
+        while self._sub:
+            b = self._sub[0]
+            if not self._sub_started:
+                b.start(state, now_ns)
+                self._sub_started = True
+            out = b.update(state, now_ns)
+            if not isinstance(out, Done):
+                return out
+            self._sub.popleft()
+            self._sub_started = False
+        o = self.move.origin
+        if o is None:  # the move never saw a state: nothing to compare (cannot happen in a program)
+            return Done(True, "baseline move not measured")
+        s = state.state
+        measured = (s.x - o.x, s.y - o.y, s.z - o.z)
+        why = baseline_disagreement(measured, self.move.commanded, self.init)
+        if not why:
+            again = f" after {self.reflights} re-flight(s)" if self.reflights else ""
+            return Done(
+                True, f"baseline move {_cm(measured)} agrees with the command {_cm(self.move.commanded)}{again}"
+            )
+        self.reasons.append(why)
+        if self.reflights >= self.init.baseline_check_reflights:
+            return Done(
+                False,
+                f"map initialisation failed before the second keyframe: {why}; "
+                f"{self.reflights} re-flight(s) did not fix it",
+            )
+        self.reflights += 1
+        log.warning("map initialisation: %s; flying it again (%d of %d)", why, self.reflights,
+                    self.init.baseline_check_reflights)  # fmt: skip
+        i, flags = self.init, {"uses_vision": False, "mode": "init"}
+        # The re-flight waits for the arrival (3-D, GotoConfig's tolerances) up to `settle_max_s` past its reference:
+        # a move that went wrong is mostly the slow vertical loop in a gust, which the first move's short
+        # `baseline_max_extra_s` cut short.
+        self._sub = deque([
+            BaselineMove(0.0, self.goto, speed_m_s=i.baseline_speed_m_s, max_extra_s=i.settle_max_s,
+                         goal=self._goal(), **flags),  # type: ignore[arg-type]
+            Settle(i.settle_min_s, i.settle_max_s, i.settle_speed_m_s, **flags),  # type: ignore[arg-type]
+        ])  # fmt: skip
+        return self.update(state, now_ns)
+
+
 def init_program_steps(port: OpsPort, init: InitConfig, goto: GotoConfig) -> list[Behaviour]:
     """The automatic map initialisation (the paper's manual procedure, automated as tum's autoInit): hold still,
-    keyframe 1, move the known baseline to the right and up on navdata-only state, hold still, keyframe 2."""
+    keyframe 1, move the known baseline to the right and up on navdata-only state, hold still, check the move the
+    filter saw against the command (`CheckBaseline`, unless InitConfig.baseline_check is off), keyframe 2."""
     settle = {"uses_vision": False, "mode": "init"}
+    move = BaselineMove(
+        init.baseline_right_m,
+        goto,
+        speed_m_s=init.baseline_speed_m_s,
+        up_m=init.baseline_up_m,
+        max_extra_s=init.baseline_max_extra_s,
+        **settle,  # type: ignore[arg-type]
+    )
+    check: list[Behaviour] = [CheckBaseline(move, init, goto)] if init.baseline_check else []
     return [
         Settle(init.settle_min_s, init.settle_max_s, init.settle_speed_m_s, **settle),  # type: ignore[arg-type]
         RequestKeyframe(port, init.keyframe_timeout_s, "first", **settle),  # type: ignore[arg-type]
-        BaselineMove(
-            init.baseline_right_m,
-            goto,
-            speed_m_s=init.baseline_speed_m_s,
-            up_m=init.baseline_up_m,
-            max_extra_s=init.baseline_max_extra_s,
-            **settle,  # type: ignore[arg-type]
-        ),
+        move,
         Settle(init.settle_min_s, init.settle_max_s, init.settle_speed_m_s, **settle),  # type: ignore[arg-type]
+        *check,
         RequestKeyframe(port, init.keyframe_timeout_s, "second", **settle),  # type: ignore[arg-type]
     ]
 

@@ -230,6 +230,35 @@ class InitConfig:
     """[s] 0.2–30. An ops/keyframe without a reply after this fails the manoeuvre; the second one's reply waits for
     the mapper's initialisation (LK, E and H, bundle adjustment): measured 1–4 s with the whole stack on 2 cores, so
     3 s failed `make run` now and then. [measured]"""
+    baseline_check: bool = True
+    """Before the second keyframe, compare the filter's displacement since the baseline move started (what the vision
+    service takes as the baseline, and from its climb the map's scale) with the commanded move (behaviours.py
+    `CheckBaseline`, the limits below); a move that disagrees is flown again towards the commanded goal, and the
+    initialisation fails with the reason when it still disagrees after `baseline_check_reflights`. [measured]
+    in-process, house-frontage (1 m/s wind, gusts), 12 seeds of the 10 cm right + 15 cm up move: the climb the filter
+    saw was +0.7..+35 cm (seed 0: −11.7 cm, as the bus run's seed 0 that went 19 cm down and built a map that fusion
+    then gated and re-based until its covariance ran away); college-room 8 seeds: +14..+26 cm. With the check: seed
+    0 flown again and accepted at +11.8 cm, seed 9 (+0.7, +5.3, +3.6 cm: a long down-gust against the P-only vertical
+    loop) failed after two re-flights, the other ten as before; on the bus (vision, seed 0) the 9.3 cm descent was
+    flown again and the hold ended 0.056 m from its point (1.94 m before)."""
+    baseline_check_min_climb_fraction: float = tunable(0.4, "-", 0.0, 1.0)
+    """[-] 0–1. When the move climbs (|baseline_up_m| ≥ 2 cm), the measured climb must go the commanded way by at least
+    this fraction of it (0.4: 6 cm of 15): less gives the vision service no altimeter scale (mapper_core needs ≥ 5 cm
+    and a direction climbing ≥ 0.3; 6 cm up with 10 cm sideways climbs 0.51), so the map's scale would come from the
+    drifting navdata length; a descent, a map grown from a move other than the one commanded. [estimate]"""
+    baseline_check_max_angle_rad: float = tunable(math.radians(45.0), "rad", 0.05, math.pi / 2)
+    """[rad] 0.05–π/2. The measured displacement's direction within this of the commanded one (the initialiser's motion
+    prior; its own limit for an image solution is InitConfig.max_prior_angle_deg in vision). [measured] the accepted
+    in-process moves above: ≤ 30° (a climb overshooting in the gusts). [estimate]"""
+    baseline_check_length_ratio_min: float = tunable(0.5, "-", 0.05, 1.0)
+    """[-] 0.05–1. The measured displacement at least this times the commanded length ... [estimate]"""
+    baseline_check_length_ratio_max: float = tunable(2.5, "-", 1.0, 10.0)
+    """[-] 1–10. ... and at most this times it (in-process accepted moves: 0.7–2.0 ×; a longer baseline only adds
+    parallax, but one far beyond the command is a gust or a filter jump, not a move). [estimate]"""
+    baseline_check_reflights: int = tunable(2, "-", 0, 5)
+    """[-] 0–5. A disagreeing move is flown again (towards the commanded goal from where keyframe 1 was taken, then
+    the settle) up to this many times before the initialisation fails. Keyframe 1 stays: the vision service's
+    initialisation waits for the second keyframe, so this manoeuvre cannot start over by itself. [estimate]"""
 
     def __post_init__(self) -> None:
         check_tunables(self, ControlConfigError)

@@ -61,9 +61,10 @@ class BusOpsPort:
         self._bus = bus
         self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="control-req")
 
-    def submit(self, verb: str, timeout_s: float) -> Future[OpsReply]:
+    def submit(self, verb: str, timeout_s: float, restart: bool = False) -> Future[OpsReply]:
         # The service's own wait ends (with a clear reply) before the query's timeout does.
-        req = OpsRequest(verb=verb, timeout_s=max(timeout_s - 0.5, 0.1), requester=SERVICE_NAME)  # type: ignore[arg-type]
+        req = OpsRequest(verb=verb, timeout_s=max(timeout_s - 0.5, 0.1), requester=SERVICE_NAME,  # type: ignore[arg-type]
+                         restart=restart)  # fmt: skip
         return self._pool.submit(self._bus.request, verb, req, timeout_s)
 
     def shutdown(self) -> None:

@@ -63,7 +63,7 @@ HOLD_POINT_WINDOW_S = 2.0  # [s] as services/eval/hold.py
 class _NoOps:
     """The controller's OpsPort: nothing else on this 'bus' (hold needs no other service)."""
 
-    def submit(self, verb: str, timeout_s: float) -> Future[OpsReply]:
+    def submit(self, verb: str, timeout_s: float, restart: bool = False) -> Future[OpsReply]:
         fut: Future[OpsReply] = Future()
         fut.set_result(OpsReply(verb=verb, ok=False, message="no services in process"))  # type: ignore[arg-type]
         return fut

@@ -49,6 +49,10 @@ INIT_BASELINE_FIRST_M = 0.10  # [m] the control's default sideways move, which t
 INIT_BASELINE_FAR_M = (0.8, 1.0)
 # the failure reasons (vision/init.py) that mean "move farther": the scene is deep for the baseline flown
 FAR_SCENE_REASONS = ("do not fix the direction of the move", "too little parallax")
+# the failure reason (control/behaviours.py BASELINE_CHECK_REASON) that means "the move went wrong" (a gust, a filter
+# jump), not "the scene needs a longer move": the next manoeuvre flies the same baseline
+MOVE_CHECK_REASONS = ("the baseline move disagrees with the command",)
+INIT_TIMEOUT_S = 60.0  # [s] one ops/init: ~12 s in-process (house-frontage), + up to two re-flown moves (~6 s each)
 HOLD_RETRY_S = 10.0  # [s] how long a refused hold is asked again after the map initialisation
 VISION_USED_WAIT_S = 5.0  # [s] after the map is made, how long fusion may take to use the visual pose
 TAKEOFF_ATTEMPTS = 3  # take-off asked again while the link reports no navdata yet (a loaded machine at start)
@@ -100,7 +104,7 @@ def next_init_baseline_m(failed: int, far: int) -> float | None:
 
 def init_map(bus: Any, on_reply: Callable[[OpsReply], None], attempts: int = INIT_ATTEMPTS) -> OpsReply:
     """`ops/init` (the control's map-initialisation maneuver), retried `INIT_RETRY_PAUSE_S` apart when refused or
-    failed; after a success, wait
+    failed (a refusal, or a move that disagreed with its command, with the same baseline); after a success, wait
     (bounded) until fusion uses the new map — it takes the visual pose after a few consistent frames, and `hold`
     needs that. Every reply goes to `on_reply`; returns the last."""
     failed = far = 0
@@ -109,12 +113,14 @@ def init_map(bus: Any, on_reply: Callable[[OpsReply], None], attempts: int = INI
             time.sleep(INIT_RETRY_PAUSE_S)  # a refusal is instant (e.g. a state a moment old): let it pass
         baseline = next_init_baseline_m(failed, far)
         reply: OpsReply = bus.request(
-            "init", OpsRequest(verb="init", baseline_m=baseline, timeout_s=40.0, requester=bus.service), timeout_s=41.0
+            "init",
+            OpsRequest(verb="init", baseline_m=baseline, timeout_s=INIT_TIMEOUT_S, requester=bus.service),
+            timeout_s=INIT_TIMEOUT_S + 1.0,
         )
         on_reply(reply)
         if reply.ok:
             break
-        if not reply.message.startswith("refused"):
+        if not reply.message.startswith("refused") and not any(why in reply.message for why in MOVE_CHECK_REASONS):
             failed += 1
             far += any(why in reply.message for why in FAR_SCENE_REASONS)
     if reply.ok:

@@ -452,12 +452,17 @@ class TrackerCore:
             return None
         return np.array([st.state.x, st.state.y, st.state.z]), st.state.yaw
 
-    def request_keyframe(self) -> KeyframeOutcome:
-        """`ops/keyframe`: step the initialisation, or add a keyframe to an existing map."""
+    def request_keyframe(self, restart: bool = False) -> KeyframeOutcome:
+        """`ops/keyframe`: step the initialisation, or add a keyframe to an existing map. `restart` (the first
+        keyframe of the control's init manoeuvre): an unfinished initialisation (its first keyframe taken, no second)
+        is dropped and this frame is its first keyframe again."""
         if self._frame is None:
             return KeyframeOutcome(False, "no video frame has arrived yet")
         if self.state == "waiting_init":
             return KeyframeOutcome(False, "the map is being initialised: wait for it")
+        if restart and self.state == "init1":
+            log.info("an unfinished initialisation dropped: its first keyframe is taken again")
+            self.state = "no_map"
         # The keyframe's attitude and filter state at the image's exposure (sample_history.py: not the newest).
         t_exposure = self._frame.t_sample_ns
         filt = self.filter_at(t_exposure)

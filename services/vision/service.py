@@ -370,7 +370,7 @@ class VisionService:
     def _ops_keyframe(self, req: OpsRequest) -> OpsReply:
         t0 = time.monotonic()
         with self.lock:
-            out = self.core.request_keyframe()
+            out = self.core.request_keyframe(restart=req.restart)
             if out.candidate is not None:
                 self._kf_pub.put(out.candidate)
             if not out.wait_for_init or not out.ok:

@@ -41,7 +41,7 @@ class VisionPort:
         self.calls: list[tuple[str, float]] = []
         self.t = 0.0
 
-    def submit(self, verb: str, timeout_s: float) -> Future[OpsReply]:
+    def submit(self, verb: str, timeout_s: float, restart: bool = False) -> Future[OpsReply]:
         self.calls.append((verb, self.t))
         fut: Future[OpsReply] = Future()
         fut.set_result(OpsReply(verb=verb, ok=True, message=f"{verb} taken"))  # type: ignore[arg-type]

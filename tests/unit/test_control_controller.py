@@ -54,8 +54,8 @@ class FakePort:
         self.message = message
         self.calls: list[str] = []
 
-    def submit(self, verb: str, timeout_s: float) -> Future[OpsReply]:
-        self.calls.append(verb)
+    def submit(self, verb: str, timeout_s: float, restart: bool = False) -> Future[OpsReply]:
+        self.calls.append(verb + (" (restart)" if restart else ""))
         fut: Future[OpsReply] = Future()
         if self.answer is not None:
             fut.set_result(OpsReply(verb=verb, ok=self.answer, message=self.message))  # type: ignore[arg-type]
@@ -470,7 +470,7 @@ def test_init_manoeuvre_runs_on_navdata_and_reports_an_unanswered_keyframe() -> 
             break
     ok, msg = ticket.done.result(0)
     assert not ok and "first keyframe" in msg and "unanswered" in msg
-    assert port.calls == ["keyframe"]
+    assert port.calls == ["keyframe (restart)"]  # a first keyframe drops an unfinished initialisation
     out = rig.tick(vision=False)
     assert out.status.mode == "idle" and "keyframe" in out.status.hovering_reason
 

@@ -147,6 +147,26 @@ def test_keyframe_requests_without_frames_or_during_init_are_refused(world) -> N
     assert core.state == "no_map"
 
 
+def test_a_restarted_first_keyframe_drops_an_unfinished_initialisation(world) -> None:
+    """The control's init manoeuvre failed after its first keyframe (e.g. the baseline check): its next attempt's
+    first keyframe, asked with `restart`, is a first keyframe again, not the second of the unfinished one."""
+    scene, renderer = world
+    core = TrackerCore(CAM)
+    T0 = scene.takeoff_camera_pose()
+    core.on_frame(renderer.render(T0), DT_NS, 1)
+    stale = core.request_keyframe()
+    assert stale.ok and stale.candidate is not None and core.state == "init1"
+    core.on_frame(renderer.render(_pose(T0, 0.05)), 2 * DT_NS, 2)
+    again = core.request_keyframe(restart=True)
+    assert again.ok and again.candidate is not None and "first keyframe" in again.message
+    assert again.candidate.reason == "init1" and again.candidate.keyframe_id != stale.candidate.keyframe_id
+    assert core.state == "init1"
+    core.on_frame(renderer.render(_pose(T0, 0.15)), 3 * DT_NS, 3)
+    second = core.request_keyframe()  # without restart: the second keyframe, as before
+    assert second.ok and second.candidate is not None and second.candidate.reason == "init2"
+    assert not core.request_keyframe(restart=True).ok  # while the mapper initialises, restart changes nothing
+
+
 def test_the_fusion_prior_is_the_filter_state_in_this_map_at_the_frame_time() -> None:
     """`TrackerCore.fusion_prior`: `FusionState.T_map_cam` extrapolated to the frame's sample time with the state's
     map velocity and yaw rate; none for another map or a state too far away in time. A keyframe candidate needs
