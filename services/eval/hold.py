@@ -117,6 +117,11 @@ def hold_metrics(t_rel_s: np.ndarray, err_m: np.ndarray, settle_band_m: float) -
     }
 
 
+# The paper's Table 1: the hold's error 20 s after the push, per scene (ANCHORS.md).
+PAPER_ERROR_AFTER = {"college-room": "0.07 m", "house-frontage": "0.10 m", "gymnasium": "0.03 m",
+                     "bare-wall": "lost within seconds"}  # fmt: skip
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -296,7 +301,8 @@ def format_table(summary: dict[str, dict[str, float]], scene: str) -> str:
         f"{'mode':<9} {'runs':>5} {'error_after_m':>14} {'rms_m':>8} {'max_m':>8} {'settle_s':>9} {'filter_rms_m':>13}"
         f" {'state->send_ms':>15}"
     )
-    lines = [f"hold in {scene}: medians over seeds (paper, college room: 0.07 m after 20 s)", head]
+    paper = PAPER_ERROR_AFTER.get(scene, "not flown")
+    lines = [f"hold in {scene}: medians over seeds (the paper in this scene, 20 s after the push: {paper})", head]
     for mode, s in summary.items():
         lines.append(
             f"{mode:<9} {int(s['ok'])}/{int(s['runs']):<3} {s['error_after_m']:>14.3f} {s['rms_m']:>8.3f} "
