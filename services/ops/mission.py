@@ -207,7 +207,7 @@ def run_mission(bus: Any, opts: MissionOptions, out: TextIO) -> MissionResult:
         if first is None:
             raise _Step("no navdata from the drone")
         say(f"navdata flowing: battery {first.battery_pct:.0f} %")
-        alive = bus.alive_services(timeout_s=1.0, expect={"sim", "vision"})  # asks again while one is missing
+        alive = bus.alive_services(timeout_s=1.0, expect={"sim"})  # asks again while it is missing
         truth_q = bus.subscribe_fifo("sim/truth", SimTruth, maxlen=400_000) if "sim" in alive else None
         request("takeoff", 15.0)
         flying = True
