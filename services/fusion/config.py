@@ -323,6 +323,16 @@ class FusionConfig:
         "[measured] gymnasium holds: position NEES 11–48 against 3 (vision_noise.py)",
         "scale the visual position noise by α ≥ 1 so the recent horizontal innovations' NIS match χ²(2)",
     )
+    vision_noise_statistic: str = _flag(
+        "difference",
+        ("difference", "innovation"),
+        "[measured] house-frontage holds: α at its cap of 100 from the push on with 'innovation' (vision_noise.py)",
+        "vision noise scale: match the NIS of consecutive poses' innovation differences (blind to slow model error "
+        "such as a gust) or of the innovations themselves",
+    )
+    vision_noise_pair_max_gap_s: float = _p(
+        0.1, "s", 0.02, 1.0, "[estimate] 3 frames at 30 Hz", "vision noise scale: longest gap between paired poses"
+    )
     vision_noise_window: int = _p(
         90, "poses", 10, 10000, "[estimate] 3 s at 30 Hz", "vision noise scale: recent poses whose NIS it matches"
     )

@@ -103,6 +103,7 @@ class Counters:
     vision_refused: int = 0  # poses of a map the consistency check refused (consistency.py)
     yaw_jumps: int = 0
     floor_steps: int = 0
+    vision_new_map_waits: int = 0  # poses of a new map before its first good one (not taken as the map yet)
 
 
 @dataclass
@@ -131,6 +132,7 @@ class Logic:
     counters: Counters = field(default_factory=Counters)
     vision_noise_scale: float = 1.0  # α: the visual position variance × this (vision_noise.py)
     vision_noise_terms: tuple[vision_noise.NisTerm, ...] = ()  # the recent poses' NIS terms it is matched to
+    vision_noise_prev: vision_noise.Innovation | None = None  # the last pose's, for the difference statistic
 
     def copy(self) -> Logic:
         # __dict__ copies (no slots): ~1 µs, against ~13 µs for copy.copy; a snapshot is taken after every sample.
@@ -565,6 +567,12 @@ class FusionFilter:
             L.counters.vision_refused += 1
             return
         if s.reset_counter != L.map_reset_counter:
+            if s.quality != "good":
+                # A new map is taken (as the world, or aligned to the estimate) on its first good pose: the poor ones
+                # right after an initialisation can be far off (house frontage, session 7: the first pose of a new
+                # map, "poor", put the drone 1162 m from its take-off and the geofence landed it).
+                L.counters.vision_new_map_waits += 1
+                return
             L.map_reset_counter = s.reset_counter
             if not L.ever_vision:  # the first map defines the world
                 z, R = self.vision_measurement(s)
@@ -584,7 +592,9 @@ class FusionFilter:
         d2 = float(y @ S_inv @ y)
         self.last_innovation["vision_d2"] = d2
         if cfg.vision_noise_adapt and L.tracking and s.quality == "good":
-            self._adapt_vision_noise(y, S, R)
+            self._adapt_vision_noise(s.t_ns, y, S, R)
+        else:
+            L.vision_noise_prev = None  # a pair spans only consecutive good, tracked poses
         inside = d2 <= cfg.gate_chi2
         if inside:
             L.rejected = 0
@@ -627,13 +637,20 @@ class FusionFilter:
         if L.rejected >= cfg.vision_reset_frames:
             self._rebase_on_vision(z, R, frame_change=False)
 
-    def _adapt_vision_noise(self, y: Array, S: Array, R: Array) -> None:
+    def _adapt_vision_noise(self, t_ns: int, y: Array, S: Array, R: Array) -> None:
         """Feed this pose's horizontal innovation to the noise scale α (vision_noise.py) for the next poses: A = the
-        prediction's part of S, B = R at α = 1."""
+        prediction's part of S, B = R at α = 1; with `vision_noise_statistic` "difference", the term is that of
+        this innovation minus the previous pose's (within `vision_noise_pair_max_gap_s`)."""
         cfg = self.cfg
         L = self.logic
-        B = R[:2, :2] / L.vision_noise_scale
-        term = vision_noise.nis_term(y[:2], S[:2, :2] - R[:2, :2], B)
+        now = vision_noise.Innovation(t_ns, y[:2].copy(), S[:2, :2] - R[:2, :2], R[:2, :2] / L.vision_noise_scale)
+        if cfg.vision_noise_statistic == "difference":
+            prev, L.vision_noise_prev = L.vision_noise_prev, now
+            if prev is None or not 0 < t_ns - prev.t_ns <= cfg.vision_noise_pair_max_gap_s * 1e9:
+                return
+            term = vision_noise.difference_term(prev, now)
+        else:
+            term = vision_noise.nis_term(now.y, now.A, now.B)
         L.vision_noise_terms, L.vision_noise_scale = vision_noise.update(
             L.vision_noise_terms,
             term,

@@ -30,7 +30,7 @@ bisection on log α over the whole window at once. r_i is decreasing in α, henc
 from __future__ import annotations
 
 import math
-from typing import Final
+from typing import Final, NamedTuple
 
 import numpy as np
 
@@ -39,6 +39,16 @@ from services.fusion.model import Array
 BISECTION_STEPS: Final = 16  # log α to 2⁻¹⁶ of its range (α within 0.01 % for α_max 100): far below the scatter
 
 NisTerm = tuple[float, float, float, float]  # u0², u1², λ0, λ1 (see module docstring)
+
+
+class Innovation(NamedTuple):
+    """One pose's horizontal innovation: sample time [ns], y (2,) [m], A = its prediction covariance and B = its
+    reported noise at α = 1 (2x2, m²)."""
+
+    t_ns: int
+    y: Array
+    A: Array
+    B: Array
 
 
 def nis_term(y_xy: Array, A: Array, B: Array) -> NisTerm | None:
@@ -55,6 +65,15 @@ def nis_term(y_xy: Array, A: Array, B: Array) -> NisTerm | None:
     lam = np.maximum(lam, 0.0)  # A is a covariance: rounding only
     out = (*(float(v) for v in u * u), *(float(v) for v in lam))
     return out if all(math.isfinite(v) for v in out) else None  # type: ignore[return-value]
+
+
+def difference_term(prev: Innovation, now: Innovation) -> NisTerm | None:
+    """The term of the difference of two consecutive innovations, d = y_k − y_(k−1): a consistent filter's
+    innovations are white, so cov d = S_k + S_(k−1), i.e. A = A_k + A_(k−1) and B = B_k + B_(k−1). A model error
+    that changes slowly against the frame interval (a gust, a wind the model has not learnt yet) is nearly the same
+    in both and cancels, so it is not read as visual noise; the visual noise (lag-1 autocorrelation 0.1–0.2 on
+    recorded holds) mostly does not."""
+    return nis_term(now.y - prev.y, now.A + prev.A, now.B + prev.B)
 
 
 def chi2_2_quantile(q: float) -> float:

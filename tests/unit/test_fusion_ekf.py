@@ -382,3 +382,49 @@ def test_a_numerical_failure_restarts_the_filter_instead_of_publishing_garbage()
         core.on_navdata(msg, arrival)
     st = core.state_at(core.filter_time_ns())  # finite again: the message validates
     assert st.reset_counter == before + 1 and st.vision_lost
+
+
+def _garbled_first_poses(events: list[tuple[int, str, Message]], map_counter: int, n: int) -> list:
+    """The events with the first n poses of map `map_counter` turned "poor" and 1 km off (a tracker's first
+    frames on a fresh map that have not converged: house frontage, session 7)."""
+    out, left = [], n
+    for arrival, kind, msg in events:
+        if left and kind == "vision" and isinstance(msg, VisionPose) and msg.reset_counter == map_counter:
+            p = msg.T_map_cam.position
+            far = msgspec.structs.replace(p, x=p.x + 1000.0, y=p.y - 600.0)
+            msg = msgspec.structs.replace(
+                msg, quality="poor", T_map_cam=msgspec.structs.replace(msg.T_map_cam, position=far)
+            )
+            left -= 1
+        out.append((arrival, kind, msg))
+    return out
+
+
+def test_a_new_map_is_taken_on_its_first_good_pose_not_on_a_poor_one() -> None:
+    sc = scripted(6.0)
+    first_map = next(m_.reset_counter for _, k, m_ in sc.events if k == "vision" and isinstance(m_, VisionPose))
+    xs: list[np.ndarray] = []
+    core = run_core(
+        _garbled_first_poses(sc.events, first_map, 5),
+        probe=lambda c, a, k: xs.append(c.filter.x[:3].copy()) if c.initialised else None,
+    )
+    assert core.filter.logic.counters.vision_new_map_waits == 5
+    assert max(float(np.linalg.norm(x[:2])) for x in xs) < 5.0  # never near the garbled 1 km
+    assert np.linalg.norm(core.filter.x[:3] - _truth(sc, core)[:3]) < 0.02
+    assert core.filter.logic.tracking
+
+
+def test_a_later_map_is_aligned_on_its_first_good_pose() -> None:
+    sc = scripted(6.0, map_reset_at=3.0)
+    counters = sorted({m_.reset_counter for _, k, m_ in sc.events if k == "vision" and isinstance(m_, VisionPose)})
+    assert len(counters) == 2
+    xs: list[np.ndarray] = []
+    core = run_core(
+        _garbled_first_poses(sc.events, counters[1], 4),
+        probe=lambda c, a, k: xs.append(c.filter.x[:3].copy()) if c.initialised else None,
+    )
+    assert core.filter.logic.counters.vision_new_map_waits == 4
+    assert core.filter.logic.counters.map_alignments == 1
+    steps = np.linalg.norm(np.diff(np.array(xs[200:]), axis=0), axis=1)
+    assert steps.max() < 0.01  # aligned on a good pose: no jump
+    assert np.linalg.norm(core.filter.x[:3] - _truth(sc, core)[:3]) < 0.02

@@ -5,6 +5,7 @@ filter it stops the gate from rejecting real poses and lowers the estimate's err
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import msgspec
@@ -112,6 +113,50 @@ def test_scale_position_scales_the_position_block_and_keeps_correlations() -> No
     assert vn.scale_position(R, 1.0) is R
 
 
+def test_difference_term_is_the_nis_of_the_difference_under_summed_covariances() -> None:
+    rng = np.random.default_rng(8)
+    A0, A1 = np.diag([2e-5, 1e-5]), np.array([[3e-5, 1e-6], [1e-6, 2e-5]])
+    B0, B1 = np.eye(2) * 9e-6, np.diag([1e-5, 8e-6])
+    y0, y1 = rng.standard_normal(2) * 0.01, rng.standard_normal(2) * 0.01
+    t = vn.difference_term(vn.Innovation(0, y0, A0, B0), vn.Innovation(33_000_000, y1, A1, B1))
+    assert t is not None
+    for alpha in (1.0, 6.0):
+        d = y1 - y0
+        direct = float(d @ np.linalg.solve(A0 + A1 + alpha * (B0 + B1), d))
+        assert vn.nis(np.array([t]), alpha)[0] == pytest.approx(direct, rel=1e-9)
+
+
+def _biased_innovations(rng: np.random.Generator, n: int, sigma_m: float, bias_m: float) -> list[vn.Innovation]:
+    """n innovations at 30 Hz: white noise whose covariance is reported honestly (σ per axis: half prediction,
+    half visual) plus a slow model error (a 0.3 Hz swing of `bias_m`, a gust the model does not know)."""
+    A = np.eye(2) * sigma_m**2 / 2.0
+    B = np.eye(2) * sigma_m**2 / 2.0
+    out = []
+    for i in range(n):
+        t = i / 30.0
+        bias = bias_m * np.array([math.sin(2 * math.pi * 0.3 * t), math.cos(2 * math.pi * 0.3 * t)])
+        out.append(vn.Innovation(int(t * 1e9), rng.standard_normal(2) * sigma_m + bias, A, B))
+    return out
+
+
+def test_a_slow_model_error_raises_the_innovation_match_but_not_the_difference_match() -> None:
+    rng = np.random.default_rng(9)
+    inn = _biased_innovations(rng, 300, sigma_m=0.004, bias_m=0.012)  # the gust 3x the noise
+    plain = np.array([vn.nis_term(i.y, i.A, i.B) for i in inn])
+    diffs = np.array([vn.difference_term(a, b) for a, b in itertools.pairwise(inn)])
+    assert vn.matched_scale(plain, 100.0, 0.9) > 4.0  # the gust read as visual noise (7.2 here)
+    assert vn.matched_scale(diffs, 100.0, 0.9) < 1.5  # honest noise: (nearly) 1
+
+
+def test_the_difference_match_still_sees_a_too_small_reported_sigma() -> None:
+    rng = np.random.default_rng(10)
+    inn = _biased_innovations(rng, 600, sigma_m=0.004, bias_m=0.0)
+    A, B = inn[0].A, inn[0].B / 16.0  # the visual half reported 4x too small in σ
+    inn = [i._replace(A=A, B=B) for i in inn]
+    diffs = np.array([vn.difference_term(a, b) for a, b in itertools.pairwise(inn)])
+    assert vn.matched_scale(diffs, 100.0, 0.9) == pytest.approx(16.0, rel=0.25)
+
+
 def test_config_refuses_a_minimum_longer_than_the_window() -> None:
     with pytest.raises(FusionConfigError, match="vision_noise_min_poses"):
         FusionConfig(vision_noise_window=20, vision_noise_min_poses=30)
@@ -153,9 +198,10 @@ def _horizontal_rms_m(events: list[tuple[int, str, object]], cfg: FusionConfig) 
     return core, math.sqrt(float(np.mean(np.square(errs))))
 
 
-def test_the_filter_learns_the_true_noise_gates_less_and_estimates_better() -> None:
+@pytest.mark.parametrize("statistic", ["difference", "innovation"])
+def test_the_filter_learns_the_true_noise_gates_less_and_estimates_better(statistic: str) -> None:
     events = _noisier_poses(12.0)
-    adapt, rms_adapt = _horizontal_rms_m(events, FusionConfig(scale_estimation=False))
+    adapt, rms_adapt = _horizontal_rms_m(events, FusionConfig(scale_estimation=False, vision_noise_statistic=statistic))
     fixed, rms_fixed = _horizontal_rms_m(events, FusionConfig(scale_estimation=False, vision_noise_adapt=False))
     alpha = adapt.filter.logic.vision_noise_scale
     truth_ratio = (EXTRA_SIGMA_M**2 + 0.003**2) / 0.003**2  # 17
