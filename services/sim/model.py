@@ -13,7 +13,6 @@ under the lock and returns a closure that renders outside it. The video latency 
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Callable
 from typing import Final
@@ -24,8 +23,8 @@ import numpy.typing as npt
 from services.link import navdata as nd
 from services.link.navdata import ArdroneState, OptionTag
 from services.sim.drone import NavdataValues, SimDrone, Truth
+from services.sim.option_writer import OptionWriter
 from services.sim.renderer import Renderer
-from services.sim.wire import zero_option
 
 EXPOSURE_S: Final = 1.0 / 60.0  # [s] front-camera exposure used for motion blur (indoor light, 30 fps sensor)
 TIME_WRAP_S: Final = 2048  # the navdata time option's 11-bit seconds
@@ -114,65 +113,8 @@ class SimModel:
         return self._values(t).state
 
     def option(self, tag: int, t: float) -> bytes | None:
-        v = self._values(t)
-        if tag == OptionTag.DEMO:
-            return nd.Demo(
-                ctrl_state=v.ctrl_state,
-                vbat_flying_percentage=v.battery_percent,
-                theta=v.theta_mdeg,
-                phi=v.phi_mdeg,
-                psi=v.psi_mdeg,
-                altitude=v.altitude_mm,
-                vx=v.vx_mm_s,
-                vy=v.vy_mm_s,
-                vz=v.vz_mm_s,
-                num_frames=0,
-                detection_raw=bytes(nd.Demo.SIZE - 44),
-            ).pack()
-        if tag == OptionTag.TIME:
-            whole = math.floor(v.drone_time_s)
-            micros = min(999_999, int((v.drone_time_s - whole) * 1e6))
-            return nd.Time.from_parts(whole % TIME_WRAP_S, micros).pack()
-        if tag == OptionTag.RAW_MEASURES:
-            raw = nd.RawMeasures.unpack(zero_option(tag))
-            return dataclasses.replace(raw, vbat_raw=v.vbat_mv, alt_temp_raw=v.altitude_raw_mm).pack()
-        if tag == OptionTag.PHYS_MEASURES:
-            phys = nd.PhysMeasures.unpack(zero_option(tag))
-            return dataclasses.replace(phys, phys_accs=v.phys_accs_mg, phys_gyros=v.phys_gyros_deg_s).pack()
-        if tag == OptionTag.EULER_ANGLES:
-            return nd.EulerAngles(theta_a=v.theta_a_mdeg, phi_a=v.phi_a_mdeg).pack()
-        if tag == OptionTag.ALTITUDE:
-            alt = nd.Altitude.unpack(zero_option(tag))
-            return dataclasses.replace(
-                alt,
-                altitude_vision=v.altitude_mm,
-                altitude_vz=v.altitude_vz_mm_s,
-                altitude_ref=v.altitude_ref_mm,
-                altitude_raw=v.altitude_raw_mm,
-            ).pack()
-        if tag == OptionTag.PRESSURE_RAW:
-            pr = nd.PressureRaw.unpack(zero_option(tag))
-            return dataclasses.replace(pr, pressure=v.pressure_pa, temperature=v.pressure_temperature_raw).pack()
-        if tag == OptionTag.MAGNETO:
-            mag = nd.Magneto.unpack(zero_option(tag))
-            mx, my, mz = v.magneto_counts
-            return dataclasses.replace(
-                mag,
-                mx=mx,
-                my=my,
-                mz=mz,
-                magneto_raw=v.magneto_mg,
-                magneto_rectified=v.magneto_rectified_mg,
-                magneto_offset=v.magneto_offset_mg,
-                heading_unwrapped=v.heading_magneto_unwrapped_deg,
-                heading_gyro_unwrapped=v.heading_gyro_unwrapped_deg,
-                heading_fusion_unwrapped=v.heading_fusion_unwrapped_deg,
-                magneto_calibration_ok=v.magneto_calibration_ok,
-            ).pack()
-        if tag == OptionTag.WIND_SPEED:
-            wind = nd.WindSpeed.unpack(zero_option(tag))
-            return dataclasses.replace(wind, wind_speed=v.wind_speed_m_s, wind_angle=v.wind_angle_deg).pack()
-        return None
+        build = _OPTION_BUILDERS.get(tag)
+        return None if build is None else build(self._values(t))
 
     # --- camera ------------------------------------------------------------------------------------------------
     def prepare_frame(self, t: float) -> Callable[[], Image]:
@@ -200,3 +142,62 @@ class SimModel:
 
     def frame(self, t: float) -> Image:
         return self.prepare_frame(t)()
+
+
+# --- navdata options ---------------------------------------------------------------------------------------------
+# Each option the model fills: a writer of its fields (services/sim/option_writer.py: the same bytes as setting
+# them on the all-zero option and packing it, without the per-packet decode/copy) and the values that go in.
+
+_DEMO = OptionWriter(nd.Demo, ("ctrl_state", "vbat_flying_percentage", "theta", "phi", "psi", "altitude", "vx", "vy",
+                               "vz"))  # fmt: skip
+_RAW = OptionWriter(nd.RawMeasures, ("vbat_raw", "alt_temp_raw"))
+_PHYS = OptionWriter(nd.PhysMeasures, ("phys_accs", "phys_gyros"))
+_EULER = OptionWriter(nd.EulerAngles, ("theta_a", "phi_a"))
+_ALTITUDE = OptionWriter(nd.Altitude, ("altitude_vision", "altitude_vz", "altitude_ref", "altitude_raw"))
+_PRESSURE = OptionWriter(nd.PressureRaw, ("pressure", "temperature"))
+_MAGNETO = OptionWriter(
+    nd.Magneto,
+    ("mx", "my", "mz", "magneto_raw", "magneto_rectified", "magneto_offset", "heading_unwrapped",
+     "heading_gyro_unwrapped", "heading_fusion_unwrapped", "magneto_calibration_ok"),
+)  # fmt: skip
+_WIND = OptionWriter(nd.WindSpeed, ("wind_speed", "wind_angle"))
+
+
+def _time_option(v: NavdataValues) -> bytes:
+    whole = math.floor(v.drone_time_s)
+    micros = min(999_999, int((v.drone_time_s - whole) * 1e6))
+    return nd.Time.from_parts(whole % TIME_WRAP_S, micros).pack()
+
+
+_OPTION_BUILDERS: Final[dict[int, Callable[[NavdataValues], bytes]]] = {
+    OptionTag.DEMO: lambda v: _DEMO.pack(
+        v.ctrl_state,
+        v.battery_percent,
+        v.theta_mdeg,
+        v.phi_mdeg,
+        v.psi_mdeg,
+        v.altitude_mm,
+        v.vx_mm_s,
+        v.vy_mm_s,
+        v.vz_mm_s,
+    ),
+    OptionTag.TIME: _time_option,
+    OptionTag.RAW_MEASURES: lambda v: _RAW.pack(v.vbat_mv, v.altitude_raw_mm),
+    OptionTag.PHYS_MEASURES: lambda v: _PHYS.pack(v.phys_accs_mg, v.phys_gyros_deg_s),
+    OptionTag.EULER_ANGLES: lambda v: _EULER.pack(v.theta_a_mdeg, v.phi_a_mdeg),
+    OptionTag.ALTITUDE: lambda v: _ALTITUDE.pack(
+        v.altitude_mm, v.altitude_vz_mm_s, v.altitude_ref_mm, v.altitude_raw_mm
+    ),
+    OptionTag.PRESSURE_RAW: lambda v: _PRESSURE.pack(v.pressure_pa, v.pressure_temperature_raw),
+    OptionTag.MAGNETO: lambda v: _MAGNETO.pack(
+        *v.magneto_counts,
+        v.magneto_mg,
+        v.magneto_rectified_mg,
+        v.magneto_offset_mg,
+        v.heading_magneto_unwrapped_deg,
+        v.heading_gyro_unwrapped_deg,
+        v.heading_fusion_unwrapped_deg,
+        v.magneto_calibration_ok,
+    ),
+    OptionTag.WIND_SPEED: lambda v: _WIND.pack(v.wind_speed_m_s, v.wind_angle_deg),
+}

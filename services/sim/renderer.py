@@ -297,7 +297,7 @@ class Renderer:
         self._lens_jac = np.stack([(xr - xl).ravel(), (xd - xu_).ravel(), (yr - yl).ravel(), (yd - yu_).ravel()])
         bank_rng = np.random.default_rng(self.config.noise_bank_seed)
         self._noise_bank = bank_rng.standard_normal((2 * height, 2 * width), dtype=np.float32)
-        self._noise_cache: tuple[float, npt.NDArray[np.int16]] | None = None
+        self._noise_cache: tuple[float, Image, Image] | None = None
         self._last_levels: dict[int, list[tuple[int, int, int, int, int, int]]] = {}
 
     # --- preparation ----------------------------------------------------------------------------------------------
@@ -429,15 +429,22 @@ class Renderer:
         if sigma > 0:
             oy = int(rng.integers(0, self.height + 1))
             ox = int(rng.integers(0, self.width + 1))
-            crop = self._noise(sigma)[oy : oy + self.height, ox : ox + self.width]
-            out = cv2.add(out, crop, dtype=cv2.CV_8U)
+            up, down = self._noise(sigma)
+            crop = (slice(oy, oy + self.height), slice(ox, ox + self.width))
+            # saturate(out + n) as two saturating uint8 passes (n >= 0: + n; n < 0: - |n|; |n| capped at 255, which
+            # saturates alike): the same bytes as cv2.add(out, n_int16, dtype=CV_8U), several times faster.
+            out = cv2.subtract(cv2.add(out, up[crop]), down[crop])
         return np.asarray(out, dtype=np.uint8)
 
-    def _noise(self, sigma: float) -> npt.NDArray[np.int16]:
-        """The noise bank scaled to sigma grey levels, rounded to integers (cached for the last sigma)."""
+    def _noise(self, sigma: float) -> tuple[Image, Image]:
+        """The noise bank scaled to sigma grey levels and rounded to integers n, as (max(n, 0), max(-n, 0)) capped at
+        255 (uint8; cached for the last sigma)."""
         if self._noise_cache is None or self._noise_cache[0] != sigma:
-            self._noise_cache = (sigma, np.rint(self._noise_bank * sigma).astype(np.int16))
-        return self._noise_cache[1]
+            n = np.rint(self._noise_bank * sigma).astype(np.int16)
+            up = np.clip(n, 0, 255).astype(np.uint8)
+            down = np.clip(-n.astype(np.int32), 0, 255).astype(np.uint8)
+            self._noise_cache = (sigma, up, down)
+        return self._noise_cache[1], self._noise_cache[2]
 
     def _subframe_count(self, motion_px: float) -> int:
         n = max(1, math.ceil(motion_px / self.config.blur_step_px))
@@ -730,22 +737,35 @@ class Renderer:
             raw_area = np.floor(np.log2(np.maximum(rho_area, 1e-12)) + bias)
         lx_area = np.clip(raw_area, 0, self._n_levels_x[cand] - 1).astype(np.int64)
         ly_area = np.clip(raw_area, 0, self._n_levels_y[cand] - 1).astype(np.int64)
+        # Per face, over its relevant points (all faces at once): the spread of the log footprints (max - min) and
+        # whether the level is the same everywhere (irrelevant points hold level -1, below every real one).
+        any_rel = relevant.any(axis=(1, 2)).tolist()
+        spread = np.maximum(
+            np.where(relevant, log_a, -np.inf).max(axis=(1, 2)) - np.where(relevant, log_a, np.inf).min(axis=(1, 2)),
+            np.where(relevant, log_b, -np.inf).max(axis=(1, 2)) - np.where(relevant, log_b, np.inf).min(axis=(1, 2)),
+        ).tolist()
+        top = np.iinfo(np.int64).max
+        kx_max, ky_max = lx.max(axis=(1, 2)), ly.max(axis=(1, 2))
+        uniform = (
+            (np.where(relevant, lx, top).min(axis=(1, 2)) == kx_max)
+            & (np.where(relevant, ly, top).min(axis=(1, 2)) == ky_max)
+        ).tolist()
+        smooth = self._smooth[cand].tolist()
+        boxes = bbox.tolist()
+        kx_top, ky_top = kx_max.tolist(), ky_max.tolist()
+        lx_area_l, ly_area_l = lx_area.tolist(), ly_area.tolist()
         out: list[list[tuple[int, int, int, int, int, int]]] = []
         for k in range(cand.size):
-            x0, x1, y0, y1 = (int(v) for v in bbox[k])
-            rel = relevant[k]
-            if not rel.any():
-                out.append([(x0, x1, y0, y1, int(lx_area[k]), int(ly_area[k]))])
+            x0, x1, y0, y1 = boxes[k]
+            if not any_rel[k]:
+                out.append([(x0, x1, y0, y1, lx_area_l[k], ly_area_l[k])])
                 continue
-            kx, ky = lx[k], ly[k]
             # One level for the whole face unless its footprint varies by a level or more (floors, oblique walls):
             # every extra rectangle costs a round of calls and adds a mip seam.
-            spread = max(float(np.ptp(log_a[k][rel])), float(np.ptp(log_b[k][rel])))
-            uniform = kx[rel].min() == kx.max() and ky[rel].min() == ky.max()
-            if uniform or spread < _SINGLE_LEVEL_SPREAD or self._smooth[cand[k]]:
-                out.append([(x0, x1, y0, y1, int(kx.max()), int(ky.max()))])
+            if uniform[k] or spread[k] < _SINGLE_LEVEL_SPREAD or smooth[k]:
+                out.append([(x0, x1, y0, y1, kx_top[k], ky_top[k])])
                 continue
-            out.append(self._level_tiles(kx, ky, (x0, x1, y0, y1)))
+            out.append(self._level_tiles(lx[k], ly[k], (x0, x1, y0, y1)))
         return out
 
     def _level_tiles(
@@ -900,13 +920,14 @@ class Renderer:
 
 def _tile_max(log_rho: FloatArray) -> FloatArray:
     """(F, R, C) log footprints (-inf: none): the max of each point and the mid-points (means of the logs) to its 8
-    neighbours, i.e. max(L, (L + max of the neighbours) / 2)."""
-    p = np.pad(log_rho, ((0, 0), (1, 1), (1, 1)), constant_values=-np.inf)
-    _, h, w = log_rho.shape
-    neighbours = np.full_like(log_rho, -np.inf)
-    for i in range(3):
-        for j in range(3):
-            if i != 1 or j != 1:
-                np.maximum(neighbours, p[:, i : i + h, j : j + w], out=neighbours)
+    neighbours, i.e. max(L, (L + max of the neighbours) / 2).
+
+    The neighbours' max is taken over the whole 3 x 3 block (two separable passes): including the point itself
+    changes nothing, as (L + max(N, L)) / 2 = max((L + N) / 2, L) exactly."""
+    f, h, w = log_rho.shape
+    p = np.full((f, h + 2, w + 2), -np.inf)
+    p[:, 1:-1, 1:-1] = log_rho
+    rows = np.maximum(np.maximum(p[:, :, :w], p[:, :, 1 : w + 1]), p[:, :, 2:])  # (F, R + 2, C)
+    block = np.maximum(np.maximum(rows[:, :h], rows[:, 1 : h + 1]), rows[:, 2:])  # (F, R, C)
     with np.errstate(invalid="ignore"):
-        return np.fmax(log_rho, 0.5 * (log_rho + neighbours))
+        return np.fmax(log_rho, 0.5 * (log_rho + block))

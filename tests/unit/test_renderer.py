@@ -173,6 +173,23 @@ def test_noise_has_the_requested_sigma():
         assert diff.std() == pytest.approx(math.sqrt(sigma**2 + 1 / 12), rel=0.05)  # + integer rounding
 
 
+@pytest.mark.parametrize("sigma", [2.0, 150.0])
+def test_noise_is_the_saturated_sum_of_the_frame_and_the_rounded_bank_crop(sigma):
+    """The documented sensor model, byte for byte: saturate(clean + rint(sigma x bank)[random crop]), also where
+    the noise passes 255 grey levels (sigma 150) and both ends saturate."""
+    wall = _face("flat", [0, 0, 3.0], [1, 0, 0], [0, 1, 0], (20, 20), texture="checker")
+    r = Renderer(Scene("n", "", (wall,)), CAMERA, config=RenderConfig(optics_blur_sigma_px=0.0))
+    clean = r.render(np.eye(4), noise_sigma=0.0).astype(np.int32)
+    noisy = r.render(np.eye(4), noise_sigma=sigma, rng=np.random.default_rng(7))
+    draw = np.random.default_rng(7)
+    oy, ox = int(draw.integers(0, r.height + 1)), int(draw.integers(0, r.width + 1))
+    bank = np.rint(r._noise_bank * sigma).astype(np.int32)[oy : oy + r.height, ox : ox + r.width]
+    expected = np.clip(clean + bank, 0, 255).astype(np.uint8)
+    assert np.array_equal(noisy, expected)
+    if sigma > 100:
+        assert np.count_nonzero(noisy == 255) > 1000 and np.count_nonzero(noisy == 0) > 1000
+
+
 def _pushed(T: np.ndarray, speed_mps: float, yaw_rps: float, dt: float) -> np.ndarray:
     out = T.copy()
     out[:3, 3] += T[:3, 0] * speed_mps * dt
