@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -285,6 +286,8 @@ class FovCamera(_LensModel):
         small = r < _SERIES_RADIUS
         safe = np.where(small, 1.0, r)
         exact = np.arctan(safe * k) / (self.omega * safe)
+        if not small.any():  # (the common case: no point on the optical axis)
+            return exact
         kr2 = (k * r) ** 2
         series = (k / self.omega) * (1.0 - kr2 / 3.0 + kr2 * kr2 / 5.0)
         return np.where(small, series, exact)
@@ -334,8 +337,8 @@ class FovCamera(_LensModel):
         J[:, 1, 1] += g
         return xy * g[:, None], J
 
-    @property
-    def max_radius(self) -> float:
+    @cached_property
+    def max_radius(self) -> float:  # (cached: `project_valid` asks on every call; the camera is frozen)
         # PTAM: the largest distorted radius from the normalised centre to the farther image edge on each axis,
         # undistorted, times 1.5.
         fx_n, fy_n = self.fx / self.width, self.fy / self.height

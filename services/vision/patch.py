@@ -52,6 +52,7 @@ Conventions: level-0 pixels, pixel-centre convention (camera.py); level-L coordi
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -170,10 +171,11 @@ def warp_matrix(point: MapPoint, source: Keyframe, T_cam_world: FloatArray, came
 
 
 def _levels_from_det(det: FloatArray, n_levels: int) -> tuple[IntArray, BoolArray]:
-    """Search levels and validity from det(A_S) (N,)."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        lg = np.log2(np.where(det > 0, det, np.nan)) / 2.0
-    lvl = np.clip(np.rint(np.nan_to_num(lg, nan=0.0)), 0, n_levels - 1).astype(np.int64)
+    """Search levels and validity from det(A_S) (N,). (NaN -> level 0, +inf -> the last level, as np.nan_to_num
+    and np.clip would give, by ufuncs only: log2 sees only positive numbers or NaN, so nothing warns.)"""
+    lg = np.log2(np.where(det > 0, det, np.nan)) / 2.0
+    lg = np.where(np.isnan(lg), 0.0, lg)
+    lvl = np.minimum(np.maximum(np.rint(lg), 0.0), float(n_levels - 1)).astype(np.int64)
     ratio = det / np.power(4.0, lvl)
     ok = np.isfinite(det) & (det > 0) & (ratio >= MIN_WARP_RATIO) & (ratio <= MAX_WARP_RATIO)
     return lvl, ok
@@ -403,6 +405,10 @@ class PointCache:
     level: IntArray  # (P,) search level of the cached template, -1: none
     minv: FloatArray  # (P, 4) inverse warp (m00, m01, m10, m11) the template was sampled with
     t10: FloatArray  # (P, 10, 10) bordered template
+    # Made from the cached template, so that a reused template costs a gather: its zero-mean 8x8 core (made with the
+    # template) and its `template_texture` (smaller, larger eigenvalue; NaN until first needed).
+    core_zm: FloatArray  # (P, 64)
+    texture: FloatArray  # (P, 2)
     sampled: int = 0  # templates sampled / reused so far (statistics)
     reused: int = 0
 
@@ -420,7 +426,21 @@ def make_point_cache(
         level=np.full(n, -1, np.int64),
         minv=np.zeros((n, 4)),
         t10=np.zeros((n, PATCH_SIZE + 2, PATCH_SIZE + 2)),
+        core_zm=np.zeros((n, PATCH_PIXELS)),
+        texture=np.full((n, 2), np.nan),
     )
+
+
+def _cached_texture(cache: PointCache, rows: IntArray) -> tuple[FloatArray, FloatArray]:
+    """`template_texture` of the cached templates at `rows`, made on first use per template."""
+    need = rows[np.isnan(cache.texture[rows, 0])]
+    if len(need):
+        _, gx, gy = _template_gradients(cache.t10[need])
+        lam_min, lam_max = template_texture(gx, gy)
+        cache.texture[need, 0] = lam_min
+        cache.texture[need, 1] = lam_max
+    tex = cache.texture[rows]
+    return tex[:, 0], tex[:, 1]
 
 
 def find_points_arrays(
@@ -587,42 +607,64 @@ def find_points_arrays(
             okf = tm_ok[fi]
             point_cache.level[crow_f] = np.where(okf, lvl[gi_t[fi]], -1)
             point_cache.minv[crow_f] = minv[fi]
-            point_cache.t10[crow_f[okf]] = t10[fi[okf]]
+            new_rows = crow_f[okf]
+            t_new = t10[fi[okf]]
+            point_cache.t10[new_rows] = t_new
+            core_new = t_new[:, 1:9, 1:9].reshape(len(new_rows), PATCH_PIXELS)
+            point_cache.core_zm[new_rows] = core_new - core_new.mean(axis=1, keepdims=True)
+            point_cache.texture[new_rows] = np.nan
             point_cache.sampled += int(np.count_nonzero(okf))
     tpos = np.full(len(idx), -1, np.int64)  # row below idx -> template row
-    tpos[tr[tm_ok]] = np.arange(int(np.count_nonzero(tm_ok)))
-    core, gx, gy = _template_gradients(t10[tm_ok])
-    core_zm = core - core.mean(axis=1, keepdims=True)
+    rows_t = tr[tm_ok]
+    tpos[rows_t] = np.arange(len(rows_t))
+    crow_t: IntArray | None = None
+    if point_cache is not None and cache_rows is not None:  # the templates' data as made with them
+        crow_t = cache_rows[idx[rows_t]]
+        core_zm = point_cache.core_zm[crow_t]
+    else:
+        core, gx, gy = _template_gradients(t10[tm_ok])
+        core_zm = core - core.mean(axis=1, keepdims=True)
     if min_template_texture > 0.0 or min_template_isotropy > 0.0:
-        lam_min, lam_max = template_texture(gx, gy)
-        weak = np.flatnonzero((lam_min < min_template_texture) | (lam_min < min_template_isotropy * lam_max))
-        tpos[np.isin(tpos, weak)] = -1
+        if point_cache is not None and crow_t is not None:
+            lam_min, lam_max = _cached_texture(point_cache, crow_t)
+        else:
+            lam_min, lam_max = template_texture(gx, gy)
+        weak = (lam_min < min_template_texture) | (lam_min < min_template_isotropy * lam_max)  # per template row
+        if len(weak):
+            tpos[(tpos >= 0) & weak[np.maximum(tpos, 0)]] = -1
 
     # ZMSSD of every candidate, best and best distinct second per point.
     tp = tpos[pr]
     v = tp >= 0
     if not v.all():
         pr, ci, tp = pr[v], ci[v], tp[v]
-    patches = prep.corner_patches(ci)
     qx, qy = prep.corner_x[ci], prep.corner_y[ci]
     if len(pr_d):
         tp_d = tpos[pr_d]
         v = tp_d >= 0
         pr_d, qx_d, qy_d, tp_d = pr_d[v], qx_d[v], qy_d[v], tp_d[v]
+    # The candidates' zero-mean patches, corners then dense pixels, made in place in one array (a dense search has
+    # tens of thousands: no temporaries of that size beyond the templates' gather).
+    n_c = len(ci)
+    patches = np.empty((n_c + len(pr_d), PATCH_PIXELS))
+    prep.corner_patches(ci, out=patches[:n_c])
     if len(pr_d):  # (none left when every densely searched template was too weak)
-        patches = np.concatenate([patches, _window_patches(prep, levels_here[pr_d], qx_d, qy_d)])
+        _window_patches(prep, levels_here[pr_d], qx_d, qy_d, out=patches[n_c:])
         pr, tp = np.concatenate([pr, pr_d]), np.concatenate([tp, tp_d])
         qx, qy = np.concatenate([qx, qx_d]), np.concatenate([qy, qy_d])
     best = np.full(len(idx), np.inf)
     second = np.full(len(idx), np.inf)
     best_pos = np.zeros((len(idx), 2))
     if len(pr):
-        diff = patches - core_zm[tp]
+        diff = np.subtract(patches, core_zm[tp], out=patches)
         scores = np.einsum("ij,ij->i", diff, diff)
         # Best per point: sort by (point, score).
         order = np.lexsort((scores, pr))
         pr_s = pr[order]
-        bi = order[np.r_[True, pr_s[1:] != pr_s[:-1]]]
+        first = np.empty(len(pr_s), bool)
+        first[0] = True
+        np.not_equal(pr_s[1:], pr_s[:-1], out=first[1:])
+        bi = order[first]
         bp = pr[bi]
         best[bp] = scores[bi]
         best_pos[bp, 0] = qx[bi]
@@ -640,9 +682,14 @@ def find_points_arrays(
     pos = best_pos[rows_found].copy()
     conv = np.zeros(len(rows_found), bool)
     if subpixel and len(rows_found):
-        t = tpos[rows_found]
+        if point_cache is not None and cache_rows is not None:
+            core_f, gx_f, gy_f = _template_gradients(point_cache.t10[cache_rows[gi]])
+        else:
+            t = tpos[rows_found]
+            core_f, gx_f, gy_f = core[t], gx[t], gy[t]
+        G9, core9, good = _subpix_setup(core_f, gx_f, gy_f)
         pos, conv = _subpix_batch(
-            prep, levels_here[rows_found], core[t], gx[t], gy[t], best_pos[rows_found], subpix_iterations
+            prep, levels_here[rows_found], G9, core9, good, best_pos[rows_found], subpix_iterations
         )
     lv = levels_here[rows_found]
     out.uv[gi] = (pos + 0.5) * np.power(2.0, lv)[:, None] - 0.5
@@ -665,6 +712,16 @@ def template_texture(gx: FloatArray, gy: FloatArray) -> tuple[FloatArray, FloatA
     return lam_min, lam_max
 
 
+@functools.lru_cache(maxsize=64)
+def _offset_grid(rad: int) -> tuple[FloatArray, FloatArray]:
+    """Integer offsets (x, y) of the (2 rad + 1)^2 square, x fastest (flat, read-only; cached per radius)."""
+    off = np.arange(-rad, rad + 1, dtype=np.float64)
+    ox, oy = (a.ravel() for a in np.meshgrid(off, off))
+    ox.flags.writeable = False
+    oy.flags.writeable = False
+    return ox, oy
+
+
 def _dense_candidates(
     prep: PreparedTarget,
     rows: IntArray,
@@ -679,8 +736,7 @@ def _dense_candidates(
     if len(rows) == 0:
         return np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
     rad = math.ceil(float(r_l[rows].max()))
-    off = np.arange(-rad, rad + 1, dtype=np.float64)
-    ox, oy = (a.ravel() for a in np.meshgrid(off, off))
+    ox, oy = _offset_grid(rad)
     qx = np.rint(cx[rows])[:, None] + ox[None, :]
     qy = np.rint(cy[rows])[:, None] + oy[None, :]
     lv = levels[rows]
@@ -692,10 +748,14 @@ def _dense_candidates(
     return rows[r_i], qx[r_i, k_i], qy[r_i, k_i]
 
 
-def _window_patches(prep: PreparedTarget, level: IntArray, x: FloatArray, y: FloatArray) -> FloatArray:
-    """(K, 64) zero-mean 8x8 target patches centred (template convention) on integer pixels (x, y) of `level`."""
+def _window_patches(
+    prep: PreparedTarget, level: IntArray, x: FloatArray, y: FloatArray, out: FloatArray | None = None
+) -> FloatArray:
+    """(K, 64) zero-mean 8x8 target patches centred (template convention) on integer pixels (x, y) of `level`
+    (into `out`, a C-contiguous (K, 64) float64 array, if given)."""
     r = prep.row0[level] + y.astype(np.int64) - PATCH_HALF
-    pn = prep.windows8[r, x.astype(np.int64) - PATCH_HALF].reshape(len(x), -1).astype(np.float64)
+    pn = np.empty((len(x), PATCH_PIXELS)) if out is None else out
+    pn[...] = prep.windows8[r, x.astype(np.int64) - PATCH_HALF].reshape(len(x), -1)
     pn -= pn.mean(axis=1, keepdims=True)
     return pn
 
@@ -728,19 +788,36 @@ class PreparedTarget:
     windows8: npt.NDArray[np.float32]  # sliding 8x8 windows of the canvas: [r, c] is the window at row r, column c
     windows10x9: npt.NDArray[np.float32]  # sliding 10-row x 9-column windows (the sub-pixel refinement's)
 
-    def corner_patches(self, ci: IntArray) -> FloatArray:
+    def corner_patches(self, ci: IntArray, out: FloatArray | None = None) -> FloatArray:
         """(len(ci), 64) zero-mean 8x8 patches at corners `ci` (indices into the combined corner arrays; each patch is
-        made once per frame, on first use, and shared by every later search of the frame)."""
-        need = np.unique(ci[~self._done[ci]])
-        if len(need):
+        made once per frame, on first use, and shared by every later search of the frame); into `out` if given."""
+        todo = ci[~self._done[ci]]
+        if len(todo):  # the distinct corners not made yet, ascending (np.unique's result, by a mask)
+            mark = np.zeros(len(self._done), bool)
+            mark[todo] = True
+            need = mark.nonzero()[0]
             r = self.row0[self.corner_level[need]] + self.corner_y[need].astype(np.int64) - PATCH_HALF
             pn = self.windows8[r, self.corner_x[need].astype(np.int64) - PATCH_HALF].reshape(len(need), -1)
             pn = pn.astype(np.float64)
             pn -= pn.mean(axis=1, keepdims=True)
             self._patches[need] = pn
             self._done[need] = True
-        out: FloatArray = self._patches[ci]
+        if out is None:
+            return self._patches[ci]
+        np.take(self._patches, ci, axis=0, out=out)
         return out
+
+
+def _windows(canvas: npt.NDArray[np.float32], rows: int, cols: int) -> npt.NDArray[np.float32]:
+    """Read-only sliding rows x cols windows of a 2-D array: [r, c] is the window with top-left (r, c) (the view
+    `np.lib.stride_tricks.sliding_window_view` makes, built directly: that function's checks cost more than the
+    view, once per frame and window shape)."""
+    h, w = canvas.shape
+    s0, s1 = canvas.strides
+    out: npt.NDArray[np.float32] = np.lib.stride_tricks.as_strided(
+        canvas, (h - rows + 1, w - cols + 1, rows, cols), (s0, s1, s0, s1), writeable=False
+    )
+    return out
 
 
 def prepare_target(pyramid: Sequence[Image], corners: Sequence[Corners]) -> PreparedTarget:
@@ -776,27 +853,18 @@ def prepare_target(pyramid: Sequence[Image], corners: Sequence[Corners]) -> Prep
         corner_ok=ok,
         _patches=np.empty((len(cx), PATCH_PIXELS)),
         _done=np.zeros(len(cx), bool),
-        windows8=np.lib.stride_tricks.sliding_window_view(canvas, (PATCH_SIZE, PATCH_SIZE)),
-        windows10x9=np.lib.stride_tricks.sliding_window_view(canvas, (PATCH_SIZE + 2, PATCH_SIZE + 1)),
+        windows8=_windows(canvas, PATCH_SIZE, PATCH_SIZE),
+        windows10x9=_windows(canvas, PATCH_SIZE + 2, PATCH_SIZE + 1),
     )
 
 
-def _subpix_batch(
-    prep: PreparedTarget,
-    level: IntArray,
-    core: FloatArray,
-    gx: FloatArray,
-    gy: FloatArray,
-    p0: FloatArray,
-    iterations: int = SUBPIX_ITERATIONS,
-) -> tuple[FloatArray, BoolArray]:
-    """Vectorised `_subpix_single` over K points of any levels: templates (K, 64) and gradients, start positions
-    (K, 2) in level px. All 64 samples of a patch share one set of bilinear weights, so only the K positions are
-    floored. Each iteration takes a window per point from the canvas' sliding-window view (one block copy per point,
-    every level alike) as flat rows 9 wide, interpolates it with column-shifted 2-D views (horizontal, then
-    vertical lerp) and works on 8 rows x 9 columns per patch whose 9th column is ignored (the template and the step
-    matrix are zero there). The 3x3 Gauss-Newton matrices are inverted in closed form."""
-    k = len(p0)
+def _subpix_setup(
+    core: FloatArray, gx: FloatArray, gy: FloatArray
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], BoolArray]:
+    """The sub-pixel refinement's fixed part for K templates (core and gradients (K, 64)): the step matrix
+    G = H^-1 J^T (K, 3, 72), the template (K, 72), both laid out 8 rows x 9 (zero 9th column, `_subpix_batch`), and
+    whether H is invertible (K,). Row by row (the tracker's `PointCache` keeps it per template)."""
+    k = len(core)
     # H = J^T J for J = [dT/dx, dT/dy, 1] = [[ha, hb, hc], [hb, hd, he], [hc, he, hf]], inverted in closed form
     # (adjugate / det: ~20 operations on (K,) arrays instead of a batched LAPACK call).
     ha = np.einsum("ij,ij->i", gx, gx)
@@ -812,55 +880,129 @@ def _subpix_batch(
     inv_det = np.where(good, 1.0 / np.where(good, det, 1.0), 0.0)
     # Step = H^-1 J^T r; G = H^-1 J^T (K, 3, 64) is fixed (inverse compositional); row i of G is
     # Hinv[i, 0] gx + Hinv[i, 1] gy + Hinv[i, 2]. Laid out 8 x 9 (zero 9th column).
+    # Hinv's columns 0, 1, 2 as (3 rows, K): all three rows of G in three broadcast operations.
+    h0 = np.stack([a00, a01, a02]) * inv_det
+    h1 = np.stack([a01, a11, a12]) * inv_det
+    h2 = np.stack([a02, a12, a22]) * inv_det
+    g = h0[:, :, None] * gx[None] + h1[:, :, None] * gy[None] + h2[:, :, None]  # (3, K, 64)
     g4 = np.zeros((k, 3, PATCH_SIZE, PATCH_SIZE + 1), np.float32)
-    gx3 = gx.reshape(k, PATCH_SIZE, PATCH_SIZE)
-    gy3 = gy.reshape(k, PATCH_SIZE, PATCH_SIZE)
-    for i, (m0, m1, m2) in enumerate(((a00, a01, a02), (a01, a11, a12), (a02, a12, a22))):
-        s0, s1, s2 = m0 * inv_det, m1 * inv_det, m2 * inv_det
-        g4[:, i, :, :PATCH_SIZE] = s0[:, None, None] * gx3 + s1[:, None, None] * gy3 + s2[:, None, None]
-    G9 = g4.reshape(k, 3, _W9)
+    g4[:, :, :, :PATCH_SIZE] = g.transpose(1, 0, 2).reshape(k, 3, PATCH_SIZE, PATCH_SIZE)
     c3 = np.zeros((k, PATCH_SIZE, PATCH_SIZE + 1), np.float32)
     c3[:, :, :PATCH_SIZE] = core.reshape(k, PATCH_SIZE, PATCH_SIZE)
-    core9 = c3.reshape(k, _W9)
-    row0 = prep.row0[level] - PATCH_HALF  # canvas row of each window's top-left corner is row0 + y0
+    return g4.reshape(k, 3, _W9), c3.reshape(k, _W9), good
+
+
+def _subpix_batch(
+    prep: PreparedTarget,
+    level: IntArray,
+    G9: npt.NDArray[np.float32],
+    core9: npt.NDArray[np.float32],
+    good: BoolArray,
+    p0: FloatArray,
+    iterations: int = SUBPIX_ITERATIONS,
+) -> tuple[FloatArray, BoolArray]:
+    """Vectorised `_subpix_single` over K points of any levels: their `_subpix_setup` (G9, core9, good) and start
+    positions (K, 2) in level px. All 64 samples of a patch share one set of bilinear weights, so only the K positions
+    are floored. Each iteration takes a window per point from the canvas' sliding-window view (one block copy per
+    point, every level alike), interpolates the windows end to end as one flat array (horizontal, then vertical lerp)
+    and works on 8 rows x 9 columns per patch whose 9th column is ignored (the template and the step matrix are zero
+    there).
+
+    Most points converge in 3-4 iterations and the last few iterate alone, so an iteration's cost is mostly its
+    number of numpy calls (a few microseconds each), not its size: the points still iterating are kept compacted in
+    two arrays (their numbers, their matrices), and the bounds check is skipped when every start lies more than the
+    largest allowed shift inside the bounds (a point that moves farther stops)."""
+    k = len(p0)
     windows = prep.windows10x9
     n_win = (PATCH_SIZE + 2) * (PATCH_SIZE + 1)
-    # A position's 8x8 bilinear footprint stays inside when x - 4 >= 0 and x + 3 < w - 1 (so x0 + 1 exists).
-    hi_x = (prep.width[level] - PATCH_HALF - 1).astype(np.float64)
-    hi_y = (prep.height[level] - PATCH_HALF - 1).astype(np.float64)
     p = p0.astype(np.float64).copy()
-    c = np.zeros(k)
     conv = np.zeros(k, bool)
     a = np.flatnonzero(good)
+    # Per active point (columns of st): x, y, brightness offset c, start x, start y, x bound, y bound, the canvas row
+    # and column of a window's top-left corner less (y0, x0) (row0 - 4, -4), the point's index, and 1 if its start
+    # is near enough to the bounds to need the bounds check. A position's 8x8 bilinear footprint stays inside when
+    # x - 4 >= 0 and x + 3 < w - 1 (so x0 + 1 exists).
+    lv = level[a]
+    st = np.empty((len(a), 11))
+    st[:, 0:2] = p[a]
+    st[:, 2] = 0.0
+    st[:, 3:5] = st[:, 0:2]
+    st[:, 5] = prep.width[lv] - PATCH_HALF - 1
+    st[:, 6] = prep.height[lv] - PATCH_HALF - 1
+    st[:, 7] = prep.row0[lv] - PATCH_HALF
+    st[:, 8] = -PATCH_HALF
+    st[:, 9] = a
+    # Per active point: the step matrix (3 x 72) and the template in the windows' flat 10 x 9 layout (90).
+    n_g = 3 * _W9
+    gc = np.zeros((len(a), n_g + n_win), np.float32)
+    gc[:, :n_g] = G9[a].reshape(len(a), n_g)
+    gc[:, n_g : n_g + _W9] = core9[a]
+    margin = SUBPIX_MAX_SHIFT_LEVEL_PX + 0.01
+    xy_start = st[:, 3:5]
+    st[:, 10] = ~((xy_start >= PATCH_HALF + margin) & (xy_start + margin < st[:, 5:7])).all(axis=1)
+    check = bool(st[:, 10].any())
     tol2 = SUBPIX_STEP_TOL_LEVEL_PX * SUBPIX_STEP_TOL_LEVEL_PX
     shift2 = SUBPIX_MAX_SHIFT_LEVEL_PX * SUBPIX_MAX_SHIFT_LEVEL_PX
     for it in range(iterations):
-        if len(a) == 0:
+        if len(st) == 0:
             break
-        x, y = p[a, 0], p[a, 1]
-        ins = (x >= PATCH_HALF) & (x < hi_x[a]) & (y >= PATCH_HALF) & (y < hi_y[a])
-        if not ins.all():
-            a, x, y = a[ins], x[ins], y[ins]
-        x0 = np.floor(x)
-        y0 = np.floor(y)
-        fx = (x - x0).astype(np.float32)[:, None]
-        fy = (y - y0).astype(np.float32)[:, None]
-        # The 9x9 window around (x0, y0) as 81 flat entries (9 per row) plus one unused, from a 10x9 sliding window.
-        win = windows[row0[a] + y0.astype(np.int64), x0.astype(np.int64) - PATCH_HALF].reshape(-1, n_win)
-        hor = win[:, :81] + fx * (win[:, 1:82] - win[:, :81])  # (K, 81): entry 9 i + j lerps columns j, j + 1
-        top = hor[:, :_W9]
-        r = top + fy * (hor[:, PATCH_SIZE + 1 :] - top) - core9[a]  # (K, 72): rows i, i + 1; column 8 unused
+        if check:
+            xy = st[:, 0:2]
+            ins = (xy >= PATCH_HALF).all(axis=1) & (xy < st[:, 5:7]).all(axis=1)
+            if not ins.all():
+                st, gc = st[ins], gc[ins]
+                if len(st) == 0:
+                    break
+                check = bool(st[:, 10].any())
+        n = len(st)
+        xy0 = np.floor(st[:, 0:2])
+        # Per window entry: the x and y lerp weights and (from the second iteration) the brightness offset.
+        wts = np.empty((3, n), np.float32)
+        wts[0:2] = (st[:, 0:2] - xy0).T
+        wts[2] = st[:, 2]
+        wts_rep = wts.repeat(n_win, axis=1)
+        # The 9x9 window around (x0, y0) as 81 flat entries (9 per row) plus 9 unused, from a 10x9 sliding window;
+        # the windows end to end in one flat array w. Entry 90 k + 9 i + j (i, j < 9) of `hor` lerps columns j, j + 1
+        # of window row i; entry 90 k + 9 i + j (i < 8) of `res` lerps rows i, i + 1 of that and subtracts the
+        # template. The other entries mix neighbouring rows or windows and are never read: the arithmetic on the flat
+        # arrays is one numpy loop per operation, several times faster than the same on (K, 81) row slices.
+        rc = (xy0[:, ::-1] + st[:, 7:9]).astype(np.int64)
+        w = windows[rc[:, 0], rc[:, 1]].reshape(-1)
+        m = len(w) - 10  # entries of `res` computed (the last window's used ones end before)
+        hor = np.subtract(w[1:], w[:-1])
+        np.multiply(hor, wts_rep[0, :-1], out=hor)
+        np.add(w[:-1], hor, out=hor)
+        res = np.zeros((n, n_win), np.float32)
+        e = res.reshape(-1)[:m]
+        np.subtract(hor[PATCH_SIZE + 1 :], hor[:m], out=e)
+        np.multiply(e, wts_rep[1, :m], out=e)
+        np.add(hor[:m], e, out=e)
+        np.subtract(res, gc[:, n_g:], out=res)
+        r = res[:, :_W9]  # (K, 72): rows i, i + 1; column 8 unused
         if it == 0:
-            c[a] = (r.sum(axis=1) - r[:, PATCH_SIZE :: PATCH_SIZE + 1].sum(axis=1)) / PATCH_PIXELS
-        r -= c[a, None].astype(np.float32)
-        step = np.einsum("kip,kp->ki", G9[a], r)
-        p[a] -= step[:, :2]
-        c[a] += step[:, 2]
-        dxp, dyp = p[a, 0] - p0[a, 0], p[a, 1] - p0[a, 1]
-        moved = dxp * dxp + dyp * dyp > shift2
-        done = ~moved & (step[:, 0] * step[:, 0] + step[:, 1] * step[:, 1] < tol2)
-        conv[a[done]] = True
-        a = a[~(moved | done)]
+            st[:, 2] = (r.sum(axis=1) - r[:, PATCH_SIZE :: PATCH_SIZE + 1].sum(axis=1)) / PATCH_PIXELS
+            np.subtract(e, st[:, 2].astype(np.float32).repeat(n_win)[:m], out=e)
+        else:
+            np.subtract(e, wts_rep[2, :m], out=e)
+        step = np.einsum("kip,kp->ki", gc[:, :n_g].reshape(n, 3, _W9), r)
+        st[:, 0:2] -= step[:, :2]
+        st[:, 2] += step[:, 2]
+        d = st[:, 0:2] - st[:, 3:5]
+        dx, dy = d[:, 0], d[:, 1]
+        moved = dx * dx + dy * dy > shift2
+        sx, sy = step[:, 0], step[:, 1]
+        stop = moved | (sx * sx + sy * sy < tol2)
+        ki = (~stop).nonzero()[0]
+        if len(ki) < n:
+            dn = (stop & ~moved).nonzero()[0]
+            if len(dn):
+                fin = st.take(dn, axis=0)
+                ad = fin[:, 9].astype(np.int64)
+                conv[ad] = True
+                p[ad] = fin[:, 0:2]
+            st, gc = st.take(ki, axis=0), gc.take(ki, axis=0)
+            if check:
+                check = bool(st[:, 10].any())
     p[~conv] = p0[~conv]
     return p, conv
 

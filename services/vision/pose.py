@@ -75,9 +75,22 @@ def level_sigma_px(levels: npt.ArrayLike) -> FloatArray:
 def tukey_weights(r: FloatArray, sigma: float, c: float = TUKEY_C) -> FloatArray:
     """Tukey biweight w(r) = (1 - (r / (c sigma))^2)^2 inside c sigma, 0 outside (NaN -> 0)."""
     u = r * (1.0 / (c * sigma))
-    with np.errstate(invalid="ignore"):
-        w: FloatArray = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)  # NaN compares False -> 0
+    # NaN compares False -> 0; no operation here raises "invalid" on NaN or inf (so no np.errstate, whose context
+    # manager costs more than the arithmetic on a few hundred points).
+    w: FloatArray = np.where(u < 1.0, (1.0 - u * u) ** 2, 0.0)
     return w
+
+
+def median(x: FloatArray) -> float:
+    """`np.median` of a 1-D float64 array without NaN, the same number (the middle value, or the mean of the two
+    middle ones as (a + b) / 2), by one partition: np.median's wrapper costs ~8x the partition on a few hundred
+    values, and the pose solver takes up to six medians per call."""
+    n = len(x)
+    h = n // 2
+    if n % 2:
+        return float(np.partition(x, h)[h])
+    part = np.partition(x, (h - 1, h))
+    return (float(part[h - 1]) + float(part[h])) / 2.0
 
 
 def robust_sigma(r: FloatArray, min_sigma: float = DEFAULT_MIN_SIGMA) -> float:
@@ -85,7 +98,7 @@ def robust_sigma(r: FloatArray, min_sigma: float = DEFAULT_MIN_SIGMA) -> float:
     finite = r[np.isfinite(r)]
     if len(finite) == 0:
         return math.inf
-    return max(float(np.median(finite)) / RAYLEIGH_MEDIAN, min_sigma)
+    return max(median(finite) / RAYLEIGH_MEDIAN, min_sigma)
 
 
 def _jacobian(Jp: FloatArray, pc: FloatArray, inv_s: FloatArray, rotation_only: bool) -> FloatArray:
@@ -176,9 +189,13 @@ def _linearise(
     return e, en, r, J
 
 
-def _normal_equations(J: FloatArray, en: FloatArray, w: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """H = sum w J^T J, g = sum w J^T e by one BLAS product on the sqrt(w)-scaled stacked rows."""
-    ok = w > 0
+def _normal_equations(
+    J: FloatArray, en: FloatArray, w: FloatArray, ok: BoolArray | None = None
+) -> tuple[FloatArray, FloatArray]:
+    """H = sum w J^T J, g = sum w J^T e by one BLAS product on the sqrt(w)-scaled stacked rows (ok: w > 0 if the
+    caller has it)."""
+    if ok is None:
+        ok = w > 0
     sw = np.sqrt(w[ok])
     dof = J.shape[2]
     Jw = (J[ok] * sw[:, None, None]).reshape(-1, dof)
@@ -227,16 +244,17 @@ def _solve(
         if not math.isfinite(sig):
             break
         w = tukey_weights(r, sig, tukey_c)
-        if not np.any(w > 0):
+        ok = w > 0
+        if not ok.any():
             break
-        H, g = _normal_equations(J, en, w)
+        H, g = _normal_equations(J, en, w, ok)
         try:
             step = np.asarray(-np.linalg.solve(H, g), dtype=np.float64)
         except np.linalg.LinAlgError:
             break
         xi = np.r_[np.zeros(3), step] if rotation_only else step
         T = exp_se3(xi) @ T
-        if float(np.linalg.norm(step)) < tol:
+        if math.sqrt(float(step @ step)) < tol:  # |step| (np.linalg.norm's own arithmetic)
             if linear:  # confirm on an exact linearisation before stopping
                 relinearise = True
                 continue
@@ -252,10 +270,11 @@ def _solve(
     if np.count_nonzero(ok) >= 3:
         # Residual scale of the inliers alone (the median over all points is inflated by the outliers).
         sig_in = sig if fixed_sigma is not None else robust_sigma(r[ok], min_sigma)
-        H, _ = _normal_equations(J, en, w)
+        H, _ = _normal_equations(J, en, w, ok)
         sl = slice(3, 6) if rotation_only else slice(0, 6)
         Hb = H[sl, sl]
-        if np.linalg.cond(Hb) < 1e12:
+        sv = np.linalg.svd(Hb, compute_uv=False)  # np.linalg.cond's 2-norm condition number, without its wrapper
+        if sv[-1] > 0.0 and float(sv[0]) / float(sv[-1]) < 1e12:
             block = sig_in * sig_in * np.linalg.inv(Hb)
             cov = np.zeros((6, 6))
             cov[sl, sl] = 0.5 * (block + block.T)

@@ -14,6 +14,11 @@ import numpy.typing as npt
 
 FloatArray = npt.NDArray[np.float64]
 
+_I3 = np.eye(3)
+_I3.flags.writeable = False
+_I4 = np.eye(4)
+_I4.flags.writeable = False
+
 
 def hat(w: npt.ArrayLike) -> FloatArray:
     """3-vector -> skew-symmetric matrix with hat(w) @ v == cross(w, v)."""
@@ -61,12 +66,22 @@ def _left_jacobian(phi: FloatArray) -> FloatArray:
 
 
 def exp_se3(xi: npt.ArrayLike) -> FloatArray:
-    """Twist (rho [m], phi [rad]) -> 4x4 transform."""
+    """Twist (rho [m], phi [rad]) -> 4x4 transform: `exp_so3(phi)` and `_left_jacobian(phi) @ rho` with the
+    same arithmetic, sharing hat(phi) and the trigonometry (the pose solver calls this once per iteration)."""
     v = np.asarray(xi, dtype=np.float64).reshape(6)
     rho, phi = v[:3], v[3:]
-    T = np.eye(4)
-    T[:3, :3] = exp_so3(phi)
-    T[:3, 3] = _left_jacobian(phi) @ rho
+    th2 = float(phi @ phi)
+    K = hat(phi)
+    T = _I4.copy()
+    if th2 < 1e-12:
+        T[:3, :3] = _I3 + K + 0.5 * K @ K
+        V = _I3 + 0.5 * K + K @ K / 6.0
+    else:
+        th = math.sqrt(th2)
+        sin_th, cos_th = math.sin(th), math.cos(th)
+        T[:3, :3] = _I3 + (sin_th / th) * K + ((1.0 - cos_th) / th2) * K @ K
+        V = _I3 + ((1.0 - cos_th) / th2) * K + ((th - sin_th) / (th2 * th)) * K @ K
+    T[:3, 3] = V @ rho
     return T
 
 

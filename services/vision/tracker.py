@@ -380,13 +380,11 @@ class Tracker:
             T_prior = candidates[0][0] if candidates else (self._last[0] if self._last else np.eye(4))
             result = self._lost_result(T_prior, t_sample_ns, frame_number)
         # Map statistics for the frame's result only (not for every prior tried).
-        pts = self.map.points
-        for i in result.attempted_ids.tolist():
-            p = pts.get(i)
+        get = self.map.points.get
+        for p in map(get, result.attempted_ids.tolist()):
             if p is not None:
                 p.n_attempted += 1
-        for i in result.found.ids.tolist():
-            p = pts.get(i)
+        for p in map(get, result.found.ids.tolist()):
             if p is not None:
                 p.n_found += 1
 

@@ -155,3 +155,23 @@ def test_ptam_relinearisation_reaches_the_same_pose():
     np.testing.assert_allclose(ptam.covariance, full.covariance, rtol=1e-3)
     uv_hat = FOV.project(p_world @ ptam.T_cam_world[:3, :3].T + ptam.T_cam_world[:3, 3])
     np.testing.assert_allclose(ptam.residuals_px, uv - uv_hat, atol=1e-9)
+
+
+def test_fast_median_and_exp_se3_are_bit_identical_to_their_references():
+    """The solver's shortcuts keep its numbers exactly: `pose.median` is np.median (odd and even sizes, ties), and
+    `exp_se3` is `exp_so3(phi)` with `_left_jacobian(phi) @ rho` (both branches: |phi|^2 below and above 1e-12)."""
+    from services.vision import se3
+    from services.vision.pose import median
+
+    rng = np.random.default_rng(5)
+    for n in (1, 2, 3, 250, 251):
+        x = rng.normal(size=n)
+        assert median(x) == float(np.median(x))
+        xr = np.round(x, 1)  # repeated values
+        assert median(xr) == float(np.median(xr))
+    for scale in (1e-9, 1e-7, 1e-3, 1.0, 3.0):
+        for xi in rng.normal(size=(200, 6)) * scale:
+            T = np.eye(4)
+            T[:3, :3] = se3.exp_so3(xi[3:])
+            T[:3, 3] = se3._left_jacobian(xi[3:]) @ xi[:3]
+            assert np.array_equal(exp_se3(xi), T)
