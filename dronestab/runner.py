@@ -3,9 +3,10 @@ death, stop. Exit status 0 on a clean stop, 1 when the service died (so the supe
 
 from __future__ import annotations
 
+import signal
 import threading
 import time
-from typing import Protocol
+from typing import Any, Protocol
 
 
 class Runnable(Protocol):
@@ -35,3 +36,16 @@ def run_until_stopped(svc: Runnable, duration_s: float | None = None, stop: thre
         died = svc.stopped.is_set()
         svc.stop()
     return 1 if died else 0
+
+
+def interrupt_on_stop_signals() -> None:
+    """From now on SIGTERM and SIGINT raise KeyboardInterrupt in the main thread, so a tool that starts processes
+    (the evaluations) runs its `finally` blocks and stops them. SIGTERM's default action ends the process at once and
+    leaves its children running (an `eval faults` stopped that way left a whole stack behind), and a shell that
+    starts a job in the background has it ignore SIGINT, so Python's own KeyboardInterrupt never comes."""
+
+    def handler(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)

@@ -57,6 +57,7 @@ import numpy as np
 import zenoh
 
 from dronestab.bus import Bus, BusOptions, open_router
+from dronestab.runner import interrupt_on_stop_signals
 from schemas import (
     ControlCommand,
     ControlStatus,
@@ -841,6 +842,7 @@ def run_eval(opts: FaultOptions, out_json: Path | None, work: Path) -> int:
 
 
 def main_args(args: Any) -> int:
+    interrupt_on_stop_signals()  # a SIGTERM or SIGINT stops the processes this run started
     faults = tuple(args.fault or default_faults(args.mode))
     opts = FaultOptions(faults=faults, mode=args.mode, seed=args.seed, scene=args.scene)
     return run_eval(opts, args.json, args.work)

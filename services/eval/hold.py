@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from dronestab.bus import Bus, BusOptions, open_router
+from dronestab.runner import interrupt_on_stop_signals
 from schemas import ControlCommand, ControlStatus, FusionState, LinkStatus, Navdata, OpsRequest, SimTruth
 from schemas.geometry import Vec3
 from services.ops.mission import INIT_ATTEMPTS, hold_here, init_map
@@ -362,6 +363,7 @@ def run_eval(opts: HoldOptions, out_json: Path | None, png: Path | None, work: P
 
 
 def main_args(args: Any) -> int:
+    interrupt_on_stop_signals()  # a SIGTERM or SIGINT stops the processes this run started
     if getattr(args, "in_process", False):
         from services.eval.hold_inprocess import InprocessOptions, run_seeds
 
