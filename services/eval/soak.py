@@ -31,7 +31,6 @@ import contextlib
 import json
 import math
 import os
-import signal
 import threading
 import time
 from dataclasses import asdict, dataclass, field
@@ -41,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from dronestab.bus import Bus, BusOptions
+from dronestab.runner import interrupt_on_stop_signals
 from schemas import ControlStatus, MapUpdate, OpsRequest, SimTruth
 from services.eval.hold import _free_port, hold_point_xy
 from services.ops.mission import SETTLE_S, take_off_and_hold
@@ -536,13 +536,8 @@ def run_eval(opts: SoakOptions, out_json: Path | None, work: Path) -> int:
     return 0 if res.ok else 1
 
 
-def _interrupt(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt  # the stack is stopped in run_soak's finally (its services run in sessions of their own)
-
-
 def main_args(args: Any) -> int:
-    signal.signal(signal.SIGTERM, _interrupt)
-    signal.signal(signal.SIGINT, _interrupt)  # also where a shell started it in the background (SIGINT ignored)
+    interrupt_on_stop_signals()  # run_soak's finally stops the stack (its services run in sessions of their own)
     opts = SoakOptions(minutes=args.minutes, mode=args.mode, scene=args.scene, seed=args.seed,
                        push_every_min=args.push_every)  # fmt: skip
     return run_eval(opts, args.json, args.work)

@@ -1,4 +1,4 @@
-"""`dronestab.runner.interrupt_on_stop_signals` (used by `eval hold` and `eval faults`): a SIGTERM, or a SIGINT to a
+"""`dronestab.runner.interrupt_on_stop_signals` (used by `eval hold`, `eval faults` and `eval soak`): a SIGTERM, or a SIGINT to a
 process that a shell started in the background (SIGINT ignored), still runs the tool's `finally` blocks — where
 the evaluations stop the stack they started — instead of ending the process at once (issue 7: an `eval faults`
 stopped by SIGTERM left its sim, link, fusion, control and vision running)."""
