@@ -1,7 +1,7 @@
-"""`dronestab.runner.interrupt_on_stop_signals` (used by `eval hold`, `eval faults` and `eval soak`): a SIGTERM, or a SIGINT to a
-process that a shell started in the background (SIGINT ignored), still runs the tool's `finally` blocks — where
-the evaluations stop the stack they started — instead of ending the process at once (issue 7: an `eval faults`
-stopped by SIGTERM left its sim, link, fusion, control and vision running)."""
+"""`dronestab.runner.interrupt_on_stop_signals` (used by `eval hold`, `eval faults` and `eval soak`): a SIGTERM,
+or a SIGINT to a process that a shell started in the background (SIGINT ignored), still runs the tool's `finally`
+blocks — where the evaluations stop the stack they started — instead of ending the process at once (issue 7: an
+`eval faults` stopped by SIGTERM left its sim, link, fusion, control and vision running)."""
 
 from __future__ import annotations
 
